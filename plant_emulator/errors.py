@@ -1,0 +1,17 @@
+"""Exception hierarchy of the plant emulator: one root, specific subclasses."""
+
+
+class PlantError(Exception):
+    """Root of every error raised by :mod:`plant_emulator`."""
+
+
+class ParameterError(PlantError, ValueError):
+    """A parameter file or value is invalid; the message names field, value and limit."""
+
+
+class KinematicsError(PlantError):
+    """Forward kinematics did not converge, or a pose is at/near a singularity."""
+
+
+class StateError(PlantError, ValueError):
+    """A state or input given to the plant is malformed (shape, NaN, outside the stroke)."""

@@ -1,0 +1,175 @@
+"""Stewart platform kinematics (geometry only: shared by the emulator and the trajectory).
+
+Conventions (as the paper): pose ``P = [X, Y, Z, alpha, beta, gamma]``, the translation of the
+platform's centre of mass in the world frame and rotations about the *fixed* X, Y, Z axes,
+``R = Rz(gamma) @ Ry(beta) @ Rx(alpha)``. The platform's velocity state is the twist
+``nu = [v, omega]``: centre-of-mass velocity and angular velocity, both in the world frame.
+Leg i joins base joint ``b_i`` (world) to top joint ``t_i`` (platform frame); its vector is
+``s_i = p + R t_i - b_i`` and its length ``l_i = |s_i|``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from plant_emulator.errors import KinematicsError
+
+FloatArray = NDArray[np.float64]
+
+FK_TOLERANCE_M = 1e-10
+"""Forward kinematics stops when every leg length matches to this (metres)."""
+FK_MAX_ITERATIONS = 50
+"""Forward kinematics gives up after this many Newton iterations."""
+FK_MAX_CONDITION = 1e8
+"""A Jacobian with a larger condition number is treated as singular."""
+
+
+def rotation(angles: ArrayLike) -> FloatArray:
+    """``R = Rz(gamma) Ry(beta) Rx(alpha)`` (rotations about the fixed axes)."""
+    a, b, g = (float(x) for x in np.asarray(angles, dtype=float).reshape(3))
+    ca, sa, cb, sb, cg, sg = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g)
+    return np.array(
+        [
+            [cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa],
+            [sg * cb, sg * sb * sa + cg * ca, sg * sb * ca - cg * sa],
+            [-sb, cb * sa, cb * ca],
+        ]
+    )
+
+
+def euler_rate_matrix(angles: ArrayLike) -> FloatArray:
+    """``E`` with ``omega = E @ [alpha_dot, beta_dot, gamma_dot]`` (world-frame omega).
+
+    ``omega = gamma_dot e_z + beta_dot Rz e_y + alpha_dot Rz Ry e_x``.
+    """
+    _, b, g = (float(x) for x in np.asarray(angles, dtype=float).reshape(3))
+    cb, sb, cg, sg = np.cos(b), np.sin(b), np.cos(g), np.sin(g)
+    return np.array([[cg * cb, -sg, 0.0], [sg * cb, cg, 0.0], [-sb, 0.0, 1.0]])
+
+
+def euler_rate_matrix_dot(angles: ArrayLike, angle_rates: ArrayLike) -> FloatArray:
+    """Time derivative of :func:`euler_rate_matrix` along ``angle_rates``."""
+    _, b, g = (float(x) for x in np.asarray(angles, dtype=float).reshape(3))
+    _, bd, gd = (float(x) for x in np.asarray(angle_rates, dtype=float).reshape(3))
+    cb, sb, cg, sg = np.cos(b), np.sin(b), np.cos(g), np.sin(g)
+    return np.array(
+        [
+            [-sg * gd * cb - cg * sb * bd, -cg * gd, 0.0],
+            [cg * gd * cb - sg * sb * bd, -sg * gd, 0.0],
+            [-cb * bd, 0.0, 0.0],
+        ]
+    )
+
+
+def twist_from_pose_rate(pose: ArrayLike, pose_rate: ArrayLike) -> FloatArray:
+    """Twist ``[v, omega]`` from the pose's time derivative ``[X', Y', Z', alpha', ...]``."""
+    p = np.asarray(pose, dtype=float)
+    pd = np.asarray(pose_rate, dtype=float)
+    return np.concatenate([pd[:3], euler_rate_matrix(p[3:]) @ pd[3:]])
+
+
+def pose_rate_from_twist(pose: ArrayLike, twist: ArrayLike) -> FloatArray:
+    """Inverse of :func:`twist_from_pose_rate`."""
+    p = np.asarray(pose, dtype=float)
+    nu = np.asarray(twist, dtype=float)
+    return np.concatenate([nu[:3], np.linalg.solve(euler_rate_matrix(p[3:]), nu[3:])])
+
+
+def leg_lengths(base: FloatArray, top: FloatArray, pose: ArrayLike) -> FloatArray:
+    """Leg lengths for a pose (inverse kinematics), given base and top joints."""
+    p = np.asarray(pose, dtype=float)
+    s = p[:3] + top @ rotation(p[3:]).T - base
+    return np.sqrt(np.einsum("ij,ij->i", s, s))
+
+
+class Kinematics:
+    """Inverse and forward kinematics and the Jacobian of one platform geometry."""
+
+    def __init__(self, base_joints_m: ArrayLike, top_joints_m: ArrayLike) -> None:
+        self.base = np.array(base_joints_m, dtype=float).reshape(6, 3)
+        self.top = np.array(top_joints_m, dtype=float).reshape(6, 3)
+
+    def legs(self, pose: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(s, r, l)``: leg vectors (6, 3), lever arms ``r_i = R t_i`` (6, 3), lengths (6,)."""
+        p = np.asarray(pose, dtype=float)
+        r = self.top @ rotation(p[3:]).T
+        s = p[:3] + r - self.base
+        return s, r, np.sqrt(np.einsum("ij,ij->i", s, s))
+
+    def inverse(self, pose: ArrayLike) -> FloatArray:
+        """Leg lengths (m) for a pose."""
+        return self.legs(pose)[2]
+
+    def jacobian(self, pose: ArrayLike) -> FloatArray:
+        """``J`` with ``l_dot = J @ nu``: row i is ``[n_i, r_i x n_i]`` (n_i the leg's unit axis)."""
+        s, r, length = self.legs(pose)
+        n = s / length[:, None]
+        return np.hstack([n, np.cross(r, n)])
+
+    def leg_rates(
+        self, pose: ArrayLike, pose_rate: ArrayLike, pose_accel: ArrayLike | None = None
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Leg lengths, velocities and accelerations from the pose and its derivatives.
+
+        ``pose_rate`` and ``pose_accel`` are time derivatives of ``[X, Y, Z, alpha, beta, gamma]``
+        (Euler-angle rates, not the twist). With ``s_dot = v + omega x r`` and
+        ``s_ddot = a + omega_dot x r + omega x (omega x r)``:
+        ``l_dot = n . s_dot`` and ``l_ddot = n . s_ddot + (|s_dot|^2 - l_dot^2) / l``.
+        """
+        p = np.asarray(pose, dtype=float)
+        pd = np.asarray(pose_rate, dtype=float)
+        pdd = np.zeros(6) if pose_accel is None else np.asarray(pose_accel, dtype=float)
+        s, r, length = self.legs(p)
+        n = s / length[:, None]
+        e = euler_rate_matrix(p[3:])
+        omega = e @ pd[3:]
+        omega_dot = e @ pdd[3:] + euler_rate_matrix_dot(p[3:], pd[3:]) @ pd[3:]
+        w_r = np.cross(omega, r)
+        s_dot = pd[:3] + w_r
+        s_ddot = pdd[:3] + np.cross(omega_dot, r) + np.cross(omega, w_r)
+        l_dot = np.einsum("ij,ij->i", n, s_dot)
+        l_ddot = (
+            np.einsum("ij,ij->i", n, s_ddot)
+            + (np.einsum("ij,ij->i", s_dot, s_dot) - l_dot**2) / length
+        )
+        return length, l_dot, l_ddot
+
+    def forward(
+        self,
+        lengths: ArrayLike,
+        guess: ArrayLike,
+        *,
+        tol_m: float = FK_TOLERANCE_M,
+        max_iterations: int = FK_MAX_ITERATIONS,
+    ) -> FloatArray:
+        """Pose whose leg lengths are ``lengths``, by Newton iteration from ``guess``.
+
+        Stops when every leg matches within ``tol_m``; raises :class:`KinematicsError` after
+        ``max_iterations``, on a non-finite iterate, or when the Jacobian's condition number
+        exceeds ``FK_MAX_CONDITION`` (near a singularity).
+        """
+        target = np.asarray(lengths, dtype=float).reshape(6)
+        x = np.array(guess, dtype=float).reshape(6)
+        residual = np.inf
+        for _ in range(max_iterations + 1):
+            residual_vec = self.inverse(x) - target
+            residual = float(np.max(np.abs(residual_vec)))
+            if residual <= tol_m:
+                return x
+            jx = self.jacobian(x).copy()
+            jx[:, 3:] = jx[:, 3:] @ euler_rate_matrix(x[3:])
+            cond = np.linalg.cond(jx)
+            if not np.isfinite(cond) or cond > FK_MAX_CONDITION:
+                raise KinematicsError(
+                    f"forward kinematics: Jacobian condition number {cond:.3g} exceeds "
+                    f"{FK_MAX_CONDITION:.0e} at pose {np.round(x, 6).tolist()} (near a singularity)"
+                )
+            x = x - np.linalg.solve(jx, residual_vec)
+            if not np.all(np.isfinite(x)):
+                break
+        raise KinematicsError(
+            f"forward kinematics did not converge for leg lengths {np.round(target, 6).tolist()}: "
+            f"residual {residual:.3g} m after {max_iterations} iterations (tolerance {tol_m:g} m); "
+            "outside the workspace or near a singularity"
+        )
