@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +26,7 @@ FloatArray = NDArray[np.float64]
 
 def default_params_path() -> Path:
     """Path of the shipped parameter file of the platform the paper simulated."""
-    return Path(str(resources.files("plant_emulator") / "data" / DEFAULT_PARAMS_NAME))
+    return Path(__file__).resolve().parent / "data" / DEFAULT_PARAMS_NAME
 
 
 @dataclass(frozen=True)

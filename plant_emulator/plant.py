@@ -1,0 +1,195 @@
+"""The plant: state, fixed-step integration, and the public stepping API (no CAN here).
+
+Example::
+
+    from plant_emulator.plant import Plant
+    plant = Plant.from_file()                    # the paper's platform, at home, at rest
+    f = plant.equilibrium_forces()               # leg forces that hold it (~4079 N each)
+    plant.step(f + 100.0, dt_s=0.001)            # six leg forces held for one millisecond
+    print(plant.pose, plant.leg_lengths, plant.leg_velocities)
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from plant_emulator import kernel
+from plant_emulator.dynamics import Dynamics, DynamicsTerms
+from plant_emulator.errors import ParameterError, StateError
+from plant_emulator.kinematics import Kinematics, pose_rate_from_twist
+from plant_emulator.params import PlatformParams, load_params
+
+FloatArray = NDArray[np.float64]
+Integrator = Literal["rk4", "semi-implicit-euler"]
+INTEGRATORS: tuple[str, ...] = ("rk4", "semi-implicit-euler")
+Backend = Literal["compiled", "numpy"]
+MAX_TILT_RAD = 1.2
+"""|beta| beyond this is refused: the fixed-axis angles are singular at beta = +/- pi/2."""
+
+
+def _vector(name: str, value: ArrayLike, size: int) -> FloatArray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (size,):
+        raise StateError(f"{name}: expected {size} values, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise StateError(f"{name}: non-finite value in {arr.tolist()}")
+    return arr.copy()
+
+
+class Plant:
+    """Rigid-body Stewart platform: six leg forces in, pose/twist and leg states out.
+
+    The state is ``(pose, twist)`` with ``pose = [X, Y, Z, alpha, beta, gamma]`` and
+    ``twist = [v, omega]`` (world frame). :meth:`step` holds the given forces constant over
+    ``dt_s`` and advances with ``substeps`` fixed steps of the chosen integrator.
+    """
+
+    def __init__(
+        self,
+        params: PlatformParams,
+        *,
+        substeps: int = 1,
+        integrator: Integrator = "rk4",
+        pose: ArrayLike | None = None,
+        twist: ArrayLike | None = None,
+        backend: Backend = "compiled",
+    ) -> None:
+        if backend not in ("compiled", "numpy"):
+            raise ParameterError(
+                f"parameter 'backend': value {backend!r} is not one of ['compiled', 'numpy']"
+            )
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise ParameterError(f"parameter 'substeps': value {substeps!r} must be an integer >= 1")
+        if integrator not in INTEGRATORS:
+            raise ParameterError(
+                f"parameter 'integrator': value {integrator!r} is not one of {list(INTEGRATORS)}"
+            )
+        self.params = params
+        self.dynamics = Dynamics(params)
+        self.kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
+        self.substeps = substeps
+        self.integrator: Integrator = integrator
+        self.backend: Backend = backend
+        d = self.dynamics
+        self._kernel_args = (
+            d.base, d.top, d.g, d.m_p, d.inertia_body, d.m_l, d.m_u, d.d_l, d.d_u, d.c0
+        )
+        self.time_s = 0.0
+        self._pose = np.array(params.home_pose, dtype=float)
+        self._twist = np.zeros(6)
+        self.set_state(self._pose if pose is None else pose, twist)
+
+    @classmethod
+    def from_file(cls, path: str | Path | None = None, **kwargs: object) -> Plant:
+        """Build a plant from a parameter file (``None``: the shipped paper platform)."""
+        return cls(load_params(path), **kwargs)  # type: ignore[arg-type]
+
+    # --- state -----------------------------------------------------------------------------
+    def set_state(self, pose: ArrayLike, twist: ArrayLike | None = None) -> None:
+        """Set pose and twist (default: at rest). Refuses a pose outside the stroke."""
+        p = _vector("pose", pose, 6)
+        nu = np.zeros(6) if twist is None else _vector("twist", twist, 6)
+        if abs(p[4]) > MAX_TILT_RAD:
+            raise StateError(f"pose: beta {p[4]:.4f} rad exceeds the limit {MAX_TILT_RAD} rad")
+        lengths = self.kinematics.inverse(p)
+        lo, hi = self.params.stroke_min_m, self.params.stroke_max_m
+        bad = np.flatnonzero((lengths < lo) | (lengths > hi))
+        if bad.size:
+            i = int(bad[0])
+            raise StateError(
+                f"pose {p.tolist()}: leg {i + 1} length {lengths[i]:.6f} m is outside the stroke "
+                f"[{lo}, {hi}] m"
+            )
+        self._pose, self._twist = p, nu
+
+    @property
+    def pose(self) -> FloatArray:
+        return self._pose.copy()
+
+    @property
+    def twist(self) -> FloatArray:
+        return self._twist.copy()
+
+    @property
+    def pose_rate(self) -> FloatArray:
+        """Time derivative of the pose (Euler-angle rates)."""
+        return pose_rate_from_twist(self._pose, self._twist)
+
+    @property
+    def leg_lengths(self) -> FloatArray:
+        return self.kinematics.inverse(self._pose)
+
+    @property
+    def leg_velocities(self) -> FloatArray:
+        return self.kinematics.jacobian(self._pose) @ self._twist
+
+    def terms(self) -> DynamicsTerms:
+        return self.dynamics.terms(self._pose, self._twist)
+
+    def energy(self) -> tuple[float, float]:
+        """``(kinetic, potential)`` in joules."""
+        return (
+            self.dynamics.kinetic_energy(self._pose, self._twist),
+            self.dynamics.potential_energy(self._pose),
+        )
+
+    def equilibrium_forces(self) -> FloatArray:
+        """Leg forces that hold the current pose at rest (``J^T f = h(x, 0)``)."""
+        return self.dynamics.inverse_dynamics(self._pose, np.zeros(6), np.zeros(6))
+
+    # --- stepping --------------------------------------------------------------------------
+    def step(self, forces_n: ArrayLike, dt_s: float) -> None:
+        """Advance by ``dt_s`` with the six leg forces held constant (zero-order hold)."""
+        f = _vector("forces_n", forces_n, 6)
+        if not (isinstance(dt_s, int | float) and math.isfinite(dt_s) and dt_s > 0):
+            raise StateError(f"dt_s: value {dt_s!r} must be a finite number > 0")
+        self._step(f, float(dt_s))
+
+    def _step(self, f: FloatArray, dt_s: float) -> None:
+        h = dt_s / self.substeps
+        if self.backend == "compiled":
+            pose, twist = self._pose.copy(), self._twist.copy()
+            method = 0 if self.integrator == "rk4" else 1
+            kernel.integrate(pose, twist, f, h, self.substeps, method, *self._kernel_args)
+        else:
+            pose, twist = self._numpy_steps(f, h)
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(twist))):
+            raise StateError(f"integration diverged at t = {self.time_s:.6f} s")
+        self._pose, self._twist = pose, twist
+        self.time_s += dt_s
+
+    def _numpy_steps(self, f: FloatArray, h: float) -> tuple[FloatArray, FloatArray]:
+        pose, twist = self._pose, self._twist
+        advance = self._rk4 if self.integrator == "rk4" else self._symplectic
+        for _ in range(self.substeps):
+            pose, twist = advance(pose, twist, f, h)
+        return pose, twist
+
+    def _derivative(
+        self, pose: FloatArray, twist: FloatArray, f: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        return pose_rate_from_twist(pose, twist), self.dynamics.acceleration(pose, twist, f)
+
+    def _rk4(
+        self, pose: FloatArray, twist: FloatArray, f: FloatArray, h: float
+    ) -> tuple[FloatArray, FloatArray]:
+        k1p, k1v = self._derivative(pose, twist, f)
+        k2p, k2v = self._derivative(pose + 0.5 * h * k1p, twist + 0.5 * h * k1v, f)
+        k3p, k3v = self._derivative(pose + 0.5 * h * k2p, twist + 0.5 * h * k2v, f)
+        k4p, k4v = self._derivative(pose + h * k3p, twist + h * k3v, f)
+        return (
+            pose + (h / 6.0) * (k1p + 2.0 * k2p + 2.0 * k3p + k4p),
+            twist + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v),
+        )
+
+    def _symplectic(
+        self, pose: FloatArray, twist: FloatArray, f: FloatArray, h: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """Semi-implicit Euler: velocity first, then position with the new velocity."""
+        twist = twist + h * self.dynamics.acceleration(pose, twist, f)
+        return pose + h * pose_rate_from_twist(pose, twist), twist
