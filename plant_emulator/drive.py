@@ -63,7 +63,9 @@ class LegDrives:
         self.force_n = self.setpoint_n + (start - self.setpoint_n) * decay
         return mean
 
-    def measure(self, lengths_m: FloatArray, velocities_m_s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def measure(
+        self, lengths_m: FloatArray, velocities_m_s: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
         """What the drives report: quantized, optionally noisy, leg position and velocity."""
         p = self.params
         pos = np.asarray(lengths_m, dtype=float)

@@ -102,7 +102,7 @@ class Kinematics:
         return self.legs(pose)[2]
 
     def jacobian(self, pose: ArrayLike) -> FloatArray:
-        """``J`` with ``l_dot = J @ nu``: row i is ``[n_i, r_i x n_i]`` (n_i the leg's unit axis)."""
+        """``J`` with ``l_dot = J @ nu``: row i is ``[n_i, r_i x n_i]``, n_i the leg axis."""
         s, r, length = self.legs(pose)
         n = s / length[:, None]
         return np.hstack([n, np.cross(r, n)])

@@ -220,7 +220,9 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
         velocity_resolution_m_s=_positive(
             "drive.velocity_resolution_m_s", d["velocity_resolution_m_s"], allow_zero=True
         ),
-        position_noise_m=_positive("drive.position_noise_m", d["position_noise_m"], allow_zero=True),
+        position_noise_m=_positive(
+            "drive.position_noise_m", d["position_noise_m"], allow_zero=True
+        ),
         velocity_noise_m_s=_positive(
             "drive.velocity_noise_m_s", d["velocity_noise_m_s"], allow_zero=True
         ),

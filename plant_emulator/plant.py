@@ -53,7 +53,7 @@ class Plant:
         self,
         params: PlatformParams,
         *,
-        substeps: int = 1,
+        substeps: int = 2,
         integrator: Integrator = "rk4",
         pose: ArrayLike | None = None,
         twist: ArrayLike | None = None,
@@ -64,7 +64,9 @@ class Plant:
                 f"parameter 'backend': value {backend!r} is not one of ['compiled', 'numpy']"
             )
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
-            raise ParameterError(f"parameter 'substeps': value {substeps!r} must be an integer >= 1")
+            raise ParameterError(
+                f"parameter 'substeps': value {substeps!r} must be an integer >= 1"
+            )
         if integrator not in INTEGRATORS:
             raise ParameterError(
                 f"parameter 'integrator': value {integrator!r} is not one of {list(INTEGRATORS)}"
@@ -77,7 +79,16 @@ class Plant:
         self.backend: Backend = backend
         d = self.dynamics
         self._kernel_args = (
-            d.base, d.top, d.g, d.m_p, d.inertia_body, d.m_l, d.m_u, d.d_l, d.d_u, d.c0
+            d.base,
+            d.top,
+            d.g,
+            d.m_p,
+            d.inertia_body,
+            d.m_l,
+            d.m_u,
+            d.d_l,
+            d.d_u,
+            d.c0,
         )
         self.time_s = 0.0
         self._pose = np.array(params.home_pose, dtype=float)

@@ -15,8 +15,28 @@ def params() -> PlatformParams:
 
 def paper_pose(t: float) -> np.ndarray:
     """The paper's workspace trajectory, eqs. (30)-(34), written out independently for tests."""
-    x = 0.1 if t <= 1 else 0.2 * t - 0.1 if t <= 2 else 0.3 if t <= 3 else -0.2 * t + 0.9 if t <= 4 else 0.1
-    y = 0.1 if t <= 2 else 0.2 * t - 0.3 if t <= 3 else 0.3 if t <= 4 else -0.2 * t + 1.1 if t <= 5 else 0.1
+    x = (
+        0.1
+        if t <= 1
+        else 0.2 * t - 0.1
+        if t <= 2
+        else 0.3
+        if t <= 3
+        else -0.2 * t + 0.9
+        if t <= 4
+        else 0.1
+    )
+    y = (
+        0.1
+        if t <= 2
+        else 0.2 * t - 0.3
+        if t <= 3
+        else 0.3
+        if t <= 4
+        else -0.2 * t + 1.1
+        if t <= 5
+        else 0.1
+    )
     z = 0.5 * t + 2.5 if t <= 1 else 3.0
     a = 0.0 if t <= 1 else 0.025 * t - 0.025 if t <= 5 else 0.1
     return np.array([x, y, z, a, 0.0, 0.0])

@@ -42,7 +42,9 @@ def _kinetic_fd(p: PlatformParams, pose: np.ndarray, pose_rate: np.ndarray) -> f
     v_up = (up_p - up_m) / (2 * d)
     n_dot = (n_p - n_m) / (2 * d)
     w_leg = np.cross(n0, n_dot)  # angular velocity of the leg axis (no spin)
-    r_dot = (rotation(pose[3:] + d * pose_rate[3:]) - rotation(pose[3:] - d * pose_rate[3:])) / (2 * d)
+    r_dot = (rotation(pose[3:] + d * pose_rate[3:]) - rotation(pose[3:] - d * pose_rate[3:])) / (
+        2 * d
+    )
     rot = rotation(pose[3:])
     w_skew = r_dot @ rot.T
     w = np.array([w_skew[2, 1], w_skew[0, 2], w_skew[1, 0]])
@@ -73,7 +75,9 @@ def dyn(params: PlatformParams) -> Dynamics:
     return Dynamics(params)
 
 
-def test_mass_matrix_is_the_kinetic_energy_of_all_bodies(dyn: Dynamics, params: PlatformParams) -> None:
+def test_mass_matrix_is_the_kinetic_energy_of_all_bodies(
+    dyn: Dynamics, params: PlatformParams
+) -> None:
     rng = np.random.default_rng(11)
     for pose in _sample_poses()[::3]:
         m = dyn.terms(pose, np.zeros(6)).mass
@@ -133,11 +137,16 @@ def test_equations_of_motion_are_lagrange_of_the_independent_lagrangian(
         assert np.allclose(gravity_model, grad_v, rtol=1e-7, atol=1e-6 * np.abs(grad_v).max())
         assert np.abs(velocity_terms).max() > 10.0  # a real test of the velocity terms
         assert np.allclose(
-            model - gravity_model, velocity_terms, rtol=1e-5, atol=1e-5 * np.abs(velocity_terms).max()
+            model - gravity_model,
+            velocity_terms,
+            rtol=1e-5,
+            atol=1e-5 * np.abs(velocity_terms).max(),
         )
 
 
-def test_potential_energy_matches_independent_formula(dyn: Dynamics, params: PlatformParams) -> None:
+def test_potential_energy_matches_independent_formula(
+    dyn: Dynamics, params: PlatformParams
+) -> None:
     for pose in _sample_poses()[::5]:
         assert dyn.potential_energy(pose) == pytest.approx(_potential(params, pose), rel=1e-12)
 
@@ -190,15 +199,21 @@ def test_force_step_moves_the_platform_as_the_jacobian_predicts(params: Platform
         cos = dl @ predicted / np.linalg.norm(dl) / np.linalg.norm(predicted)
         assert cos > 0.9999
         assert dl[leg] > 0  # pushing a leg extends it
-        assert np.linalg.norm(dl) == pytest.approx(0.5 * 0.02**2 * np.linalg.norm(predicted), rel=1e-2)
+        assert np.linalg.norm(dl) == pytest.approx(
+            0.5 * 0.02**2 * np.linalg.norm(predicted), rel=1e-2
+        )
 
 
 def _moving_state() -> tuple[np.ndarray, np.ndarray]:
-    return np.array([0.05, 0.02, 2.6, 0.02, -0.01, 0.03]), np.array([0.1, -0.05, 0.2, 0.05, 0.02, -0.03])
+    return np.array([0.05, 0.02, 2.6, 0.02, -0.01, 0.03]), np.array(
+        [0.1, -0.05, 0.2, 0.05, 0.02, -0.03]
+    )
 
 
 @pytest.mark.parametrize("backend", ["compiled", "numpy"])
-def test_kinetic_energy_conserved_without_gravity_or_force(params: PlatformParams, backend: str) -> None:
+def test_kinetic_energy_conserved_without_gravity_or_force(
+    params: PlatformParams, backend: str
+) -> None:
     from dataclasses import replace
 
     plant = Plant(replace(params, gravity_m_s2=np.zeros(3)), substeps=2, backend=backend)  # type: ignore[arg-type]
@@ -211,7 +226,9 @@ def test_kinetic_energy_conserved_without_gravity_or_force(params: PlatformParam
 
 
 @pytest.mark.parametrize("backend", ["compiled", "numpy"])
-def test_total_energy_conserved_with_gravity_and_no_actuation(params: PlatformParams, backend: str) -> None:
+def test_total_energy_conserved_with_gravity_and_no_actuation(
+    params: PlatformParams, backend: str
+) -> None:
     plant = Plant(params, substeps=2, backend=backend)  # type: ignore[arg-type]
     plant.set_state(*_moving_state())
     e0 = sum(plant.energy())

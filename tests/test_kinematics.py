@@ -109,11 +109,13 @@ def test_leg_rates_match_finite_differences(kin: Kinematics) -> None:
 def test_forward_kinematics_outside_workspace_fails_clearly(
     kin: Kinematics, params: PlatformParams
 ) -> None:
-    with pytest.raises(KinematicsError, match="did not converge|singularity"):
+    with pytest.raises(KinematicsError, match=r"did not converge|singularity"):
         kin.forward(np.array([3.0, 3.0, 3.0, 9.0, 9.0, 9.0]), params.home_pose)
 
 
-def test_forward_kinematics_reports_its_iteration_cap(kin: Kinematics, params: PlatformParams) -> None:
+def test_forward_kinematics_reports_its_iteration_cap(
+    kin: Kinematics, params: PlatformParams
+) -> None:
     target = kin.inverse(np.array([0.2, -0.1, 2.8, 0.1, 0.05, -0.1]))
     with pytest.raises(KinematicsError, match="after 1 iterations"):
         kin.forward(target, params.home_pose, max_iterations=1)

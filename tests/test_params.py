@@ -42,18 +42,24 @@ def test_unknown_key_is_refused() -> None:
 
 
 def test_wrong_type_is_refused() -> None:
-    _refused(lambda d: d["platform"].update(mass_kg="heavy"), "platform.mass_kg", "'heavy'", "number")
+    _refused(
+        lambda d: d["platform"].update(mass_kg="heavy"), "platform.mass_kg", "'heavy'", "number"
+    )
     _refused(lambda d: d["geometry"].update(home_pose=[0, 0, 2]), "geometry.home_pose", "6")
 
 
 def test_negative_mass_is_refused() -> None:
-    _refused(lambda d: d["leg"]["lower"].update(mass_kg=-92.11), "leg.lower.mass_kg", "-92.11", "> 0")
+    _refused(
+        lambda d: d["leg"]["lower"].update(mass_kg=-92.11), "leg.lower.mass_kg", "-92.11", "> 0"
+    )
 
 
 def test_non_positive_definite_inertia_is_refused() -> None:
     bad = [[304.48, 400.0, 0.0], [400.0, 304.48, 0.0], [0.0, 0.0, 608.46]]
     _refused(
-        lambda d: d["platform"].update(inertia_kg_m2=bad), "platform.inertia_kg_m2", "positive definite"
+        lambda d: d["platform"].update(inertia_kg_m2=bad),
+        "platform.inertia_kg_m2",
+        "positive definite",
     )
     _refused(lambda d: d["leg"]["upper"].update(inertia_kg_m2=[24.17, 24.17, -1.0]), "leg.upper")
 
@@ -74,7 +80,7 @@ def test_another_file_can_be_used(tmp_path: Path) -> None:
 
 
 def test_unreadable_or_invalid_file_names_the_file(tmp_path: Path) -> None:
-    with pytest.raises(ParameterError, match="nope.toml"):
+    with pytest.raises(ParameterError, match=r"nope\.toml"):
         load_params(tmp_path / "nope.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("this is [ not toml")
