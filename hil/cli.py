@@ -1,0 +1,121 @@
+"""The ``hil`` command line (also ``python -m hil``).
+
+Subcommands register themselves in :data:`_COMMANDS` (name -> (adder, runner)); a new one needs
+an ``_add_<name>(subparsers)`` that declares its options and a ``_run_<name>(args) -> int``.
+Exit status: 0 success, 1 the command ran and found a problem (e.g. a profile over the bus
+budget), 2 a usage or configuration error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from hil.errors import HilError
+from hil.protocol.busload import bus_load, format_report
+from hil.protocol.codec import Protocol
+from hil.protocol.profiles import load_profile, shipped_profile_names
+
+EXIT_OK = 0
+EXIT_PROBLEM = 1
+EXIT_USAGE = 2
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
+    return value
+
+
+def _add_profile_arguments(parser: argparse.ArgumentParser, *, many: bool) -> None:
+    """Options shared by every subcommand that works on a bus profile."""
+    names = ", ".join(shipped_profile_names())
+    parser.add_argument(
+        "--profile",
+        metavar="NAME|PATH",
+        action="append" if many else "store",
+        help=f"bus profile: a shipped name ({names}) or a .toml path"
+        + ("; repeatable (default: every shipped profile)" if many else ""),
+    )
+    parser.add_argument(
+        "--rate-hz", type=_positive_float, metavar="R", help="override the control rate, Hz"
+    )
+    parser.add_argument(
+        "--bitrate", type=_positive_float, metavar="B", help="override the nominal bit rate, bit/s"
+    )
+    parser.add_argument(
+        "--data-bitrate",
+        type=_positive_float,
+        metavar="D",
+        help="override the CAN FD data-phase bit rate, bit/s (FD profiles only)",
+    )
+    parser.add_argument("--dbc", metavar="PATH", help="DBC file (default: the shipped one)")
+
+
+def _add_busload(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "busload",
+        help="worst-case bus load of a profile",
+        description=(
+            "Print per-frame worst-case bits, the bus time per control cycle, the load and the "
+            "highest control rate within the 70 % limit. Exit status 1 if a profile is over it."
+        ),
+    )
+    _add_profile_arguments(parser, many=True)
+
+
+def _run_busload(args: argparse.Namespace) -> int:
+    protocol = Protocol.load(args.dbc)
+    names = args.profile or list(shipped_profile_names())
+    # --data-bitrate applies to the FD profiles of the default set, to any profile named.
+    status = EXIT_OK
+    reports = []
+    for name in names:
+        profile = load_profile(name)
+        profile = profile.replace(
+            rate_hz=args.rate_hz,
+            bitrate_bit_s=args.bitrate,
+            data_bitrate_bit_s=args.data_bitrate if profile.fd or args.profile else None,
+        )
+        load = bus_load(profile, protocol=protocol)
+        reports.append(format_report(load))
+        if not load.ok:
+            status = EXIT_PROBLEM
+    print("\n\n".join(reports))
+    return status
+
+
+_Adder = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
+_COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
+    "busload": (_add_busload, _run_busload),
+}
+
+
+def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="hil", description="Stewart platform hardware-in-the-loop bridge over CAN."
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for adder, _ in _COMMANDS.values():
+        adder(subparsers)
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``hil``; returns the exit status."""
+    args = _parse_args(argv)
+    _, run = _COMMANDS[args.command]
+    try:
+        return run(args)
+    except HilError as exc:
+        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,24 @@
+"""Exception hierarchy of :mod:`hil`: one root, specific subclasses.
+
+Every message names what was wrong (file, message, signal or field), the value and the limit.
+"""
+
+
+class HilError(Exception):
+    """Root of every error raised by :mod:`hil`."""
+
+
+class ConfigError(HilError, ValueError):
+    """A profile, a command-line option or a configured rate is invalid or over a budget."""
+
+
+class ProtocolError(HilError):
+    """The DBC cannot be loaded, or does not have the shape the codec relies on."""
+
+
+class EncodeError(HilError, ValueError):
+    """A value to be sent is outside its DBC range, or names no message/signal of the DBC.
+
+    Out-of-range commands are a programming or configuration error: they are refused, never
+    saturated silently.
+    """

@@ -1,0 +1,493 @@
+"""Desired trajectories: workspace pose P(t) and, through inverse kinematics, leg lengths q^d(t).
+
+Workspace trajectories (``sample(t_s) -> (P, P_dot, P_ddot)``, each a new (6,) array, pose
+``[X, Y, Z, alpha, beta, gamma]`` in m and rad, derivatives plain time derivatives):
+
+- :func:`paper_trajectory`: the paper's eqs. (30)-(34), piecewise linear with corners at
+  t = 1, 2, 3, 4, 5 s, held after 5 s;
+- :class:`PiecewiseLinearTrajectory`: any piecewise-linear path through knots (also what a CSV
+  file gives by default, :func:`load_csv_trajectory`);
+- :class:`SampledTrajectory`: rows of P, P_dot, P_ddot, each linearly interpolated (what a CSV
+  file gives with ``derivatives="finite_difference"``);
+- :class:`HoldTrajectory`: one pose, at rest.
+
+Open choices (documented where implemented):
+
+- Corners of a piecewise-linear path: exact by default. Between corners ``P_ddot = 0``; *at* a
+  corner the right-hand value is used (segment starting there); the Dirac impulses of the
+  acceleration at the corners are dropped. So ``q_dot^d`` jumps and ``q_ddot^d`` is the smooth
+  part only. Optionally ``blend_s > 0`` replaces each corner ``t_k`` (every knot but the first;
+  the last one is the stop into the hold) by a blend over ``[t_k - blend_s/2, t_k + blend_s/2)``:
+  ``"parabolic"`` (constant acceleration, ``P_ddot`` bounded by ``|dv| / blend_s`` but stepped)
+  or ``"smoothstep"`` (velocity ``v0 + dv (3 s^2 - 2 s^3)``, acceleration continuous, peak
+  ``1.5 |dv| / blend_s``). A blended path passes the corner at distance ``|dv| blend_s / 8``
+  (parabolic) or ``3 |dv| blend_s / 32`` (smoothstep) and equals the exact path outside the
+  blend windows.
+- A time within ``TIME_EPS_S`` after/before a knot counts as *at* the knot, so that
+  ``k * period_s`` lands on the corner's right-hand side despite rounding.
+- After the last knot/row the last pose is held at rest; a time before the first is refused.
+
+Joint space (:class:`JointTrajectory`): ``q^d`` is the leg *length* (m) from
+``Kinematics.leg_rates``. ``JointTrajectory.sample`` costs about 0.1 ms (numpy kinematics), too
+much for the 1 kHz cycle, so :meth:`JointTrajectory.tabulate` precomputes a :class:`JointTable`
+at the control period over the run: deterministic, and a cycle's lookup is O(1).
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil.controllers.base import Desired
+from hil.errors import HilError
+from plant_emulator.kinematics import Kinematics
+
+FloatArray = NDArray[np.float64]
+Sample = tuple[FloatArray, FloatArray, FloatArray]
+BlendShape = Literal["parabolic", "smoothstep"]
+
+TIME_EPS_S = 1e-9
+"""Times this close to a knot are treated as at the knot (right-hand value)."""
+CSV_COLUMNS = ("t", "X", "Y", "Z", "alpha", "beta", "gamma")
+"""Header of a trajectory CSV file: time (s), position (m), fixed-axis angles (rad)."""
+
+# Knots of the paper's eqs. (30)-(34): (t, X, Y, Z, alpha); beta = gamma = 0 (34).
+_PAPER_KNOTS = (
+    (0.0, 0.1, 0.1, 2.5, 0.0),
+    (1.0, 0.1, 0.1, 3.0, 0.0),
+    (2.0, 0.3, 0.1, 3.0, 0.025),
+    (3.0, 0.3, 0.3, 3.0, 0.05),
+    (4.0, 0.1, 0.3, 3.0, 0.075),
+    (5.0, 0.1, 0.1, 3.0, 0.1),
+)
+
+
+class TrajectoryError(HilError, ValueError):
+    """A trajectory's definition or a requested time is invalid (names value and limit)."""
+
+
+class WorkspaceTrajectory(ABC):
+    """Desired platform pose P(t) with its first two time derivatives."""
+
+    @property
+    @abstractmethod
+    def start_s(self) -> float:
+        """First time the trajectory is defined at."""
+
+    @property
+    @abstractmethod
+    def end_s(self) -> float:
+        """Time after which the pose is held constant."""
+
+    def sample(self, t_s: float) -> Sample:
+        """``(P, P_dot, P_ddot)`` at ``t_s`` (new arrays; t before ``start_s`` is refused)."""
+        if not math.isfinite(t_s):
+            raise TrajectoryError(f"time t_s = {t_s!r} must be finite")
+        if t_s < self.start_s - TIME_EPS_S:
+            raise TrajectoryError(
+                f"time t_s = {t_s!r} s is before the trajectory's start {self.start_s!r} s"
+            )
+        return self._sample(max(float(t_s), self.start_s))
+
+    @abstractmethod
+    def _sample(self, t_s: float) -> Sample:
+        """Compute the sample (``t_s`` already checked)."""
+
+
+class HoldTrajectory(WorkspaceTrajectory):
+    """One pose, held at rest from ``start_s`` on."""
+
+    def __init__(self, pose: ArrayLike, start_s: float = 0.0) -> None:
+        self._pose = _pose_array("pose", pose)
+        self._start_s = _finite("start_s", start_s)
+
+    @property
+    def start_s(self) -> float:
+        return self._start_s
+
+    @property
+    def end_s(self) -> float:
+        return self._start_s
+
+    def _sample(self, t_s: float) -> Sample:
+        return self._pose.copy(), np.zeros(6), np.zeros(6)
+
+
+class PiecewiseLinearTrajectory(WorkspaceTrajectory):
+    """Straight segments between knots ``(times_s[k], poses[k])``; held after the last knot.
+
+    Exact corners by default (see the module doc); ``blend_s > 0`` blends every corner
+    ``t_1 .. t_{N-1}`` with ``blend_shape``. ``blend_s`` may not exceed the shortest segment
+    (two blends would overlap).
+    """
+
+    def __init__(
+        self,
+        times_s: ArrayLike,
+        poses: ArrayLike,
+        *,
+        blend_s: float = 0.0,
+        blend_shape: BlendShape = "parabolic",
+    ) -> None:
+        t, p = _knots(times_s, poses)
+        self._t = t
+        self._t_list = [float(x) for x in t]
+        self._p = p
+        v = np.zeros_like(p)  # v[k]: velocity on [t_k, t_{k+1}); v[-1] = 0 (the hold)
+        v[:-1] = np.diff(p, axis=0) / np.diff(t)[:, None]
+        self._v = v
+        self._blend_s = _finite("blend_s", blend_s)
+        if self._blend_s < 0:
+            raise TrajectoryError(f"blend_s: value {blend_s!r} is below the limit 0 (must be >= 0)")
+        if len(t) > 1 and self._blend_s > 0:
+            shortest = float(np.min(np.diff(t)))
+            if self._blend_s > shortest:
+                raise TrajectoryError(
+                    f"blend_s: value {blend_s!r} exceeds the shortest segment {shortest!r} s"
+                )
+        if blend_shape not in ("parabolic", "smoothstep"):
+            raise TrajectoryError(
+                f"blend_shape: value {blend_shape!r} is not one of ('parabolic', 'smoothstep')"
+            )
+        self._blend_shape: BlendShape = blend_shape
+
+    @property
+    def start_s(self) -> float:
+        return self._t_list[0]
+
+    @property
+    def end_s(self) -> float:
+        return self._t_list[-1]
+
+    @property
+    def blend_s(self) -> float:
+        return self._blend_s
+
+    def _sample(self, t_s: float) -> Sample:
+        t = self._t_list
+        b = self._blend_s
+        if b > 0.0:
+            # Nearest corner k >= 1; inside its window [t_k - b/2, t_k + b/2) the blend applies.
+            k = bisect.bisect_left(t, t_s)
+            half = 0.5 * b
+            for j in (k - 1, k):
+                if 1 <= j < len(t) and t[j] - half - TIME_EPS_S <= t_s < t[j] + half - TIME_EPS_S:
+                    return self._blend(j, t_s)
+        # Segment j with t_j <= t < t_{j+1}; at a corner (within TIME_EPS_S) the right-hand one.
+        j = bisect.bisect_right(t, t_s + TIME_EPS_S) - 1
+        v = self._v[j]
+        return self._p[j] + v * (t_s - t[j]), v.copy(), np.zeros(6)
+
+    def _blend(self, k: int, t_s: float) -> Sample:
+        b = self._blend_s
+        v0, v1 = self._v[k - 1], self._v[k]
+        dv = v1 - v0
+        tau = min(max(t_s - (self._t_list[k] - 0.5 * b), 0.0), b)
+        p_start = self._p[k] - v0 * (0.5 * b)  # where the incoming segment enters the window
+        if self._blend_shape == "parabolic":
+            # Constant acceleration dv / b over the window.
+            return p_start + v0 * tau + dv * (0.5 * tau * tau / b), v0 + dv * (tau / b), dv / b
+        s = tau / b  # smoothstep: v = v0 + dv (3 s^2 - 2 s^3)
+        s2 = s * s
+        return (
+            p_start + v0 * tau + dv * (b * (s2 * s - 0.5 * s2 * s2)),
+            v0 + dv * (3.0 * s2 - 2.0 * s2 * s),
+            dv * (6.0 * (s - s2) / b),
+        )
+
+
+class SampledTrajectory(WorkspaceTrajectory):
+    """Rows of pose, rate and acceleration at ``times_s``, each linearly interpolated.
+
+    Between rows ``P_dot`` is then *not* the exact derivative of the interpolated ``P`` (each is
+    interpolated on its own); after the last row the last pose is held at rest.
+    """
+
+    def __init__(
+        self, times_s: ArrayLike, poses: ArrayLike, rates: ArrayLike, accels: ArrayLike
+    ) -> None:
+        t, p = _knots(times_s, poses)
+        self._t = t
+        self._t_list = [float(x) for x in t]
+        self._p = p
+        self._pd = _rows("rates", rates, len(t))
+        self._pdd = _rows("accels", accels, len(t))
+
+    @classmethod
+    def from_finite_differences(cls, times_s: ArrayLike, poses: ArrayLike) -> SampledTrajectory:
+        """Rates and accelerations by second-order finite differences (``numpy.gradient``)."""
+        t, p = _knots(times_s, poses)
+        if len(t) < 3:
+            raise TrajectoryError(
+                f"finite differences need at least 3 rows, got {len(t)} (use 'piecewise')"
+            )
+        pd = np.gradient(p, t, axis=0, edge_order=2)
+        pdd = np.gradient(pd, t, axis=0, edge_order=2)
+        return cls(t, p, pd, pdd)
+
+    @property
+    def start_s(self) -> float:
+        return self._t_list[0]
+
+    @property
+    def end_s(self) -> float:
+        return self._t_list[-1]
+
+    def _sample(self, t_s: float) -> Sample:
+        t = self._t_list
+        if t_s >= t[-1] - TIME_EPS_S:
+            return self._p[-1].copy(), np.zeros(6), np.zeros(6)
+        j = bisect.bisect_right(t, t_s + TIME_EPS_S) - 1
+        w = (t_s - t[j]) / (t[j + 1] - t[j])
+        return (
+            self._p[j] + w * (self._p[j + 1] - self._p[j]),
+            self._pd[j] + w * (self._pd[j + 1] - self._pd[j]),
+            self._pdd[j] + w * (self._pdd[j + 1] - self._pdd[j]),
+        )
+
+
+def paper_trajectory(
+    *, blend_s: float = 0.0, blend_shape: BlendShape = "parabolic"
+) -> PiecewiseLinearTrajectory:
+    """The paper's workspace trajectory, eqs. (30)-(34); exact corners unless ``blend_s > 0``."""
+    times = [k[0] for k in _PAPER_KNOTS]
+    poses = [[x, y, z, a, 0.0, 0.0] for _, x, y, z, a in _PAPER_KNOTS]  # beta = gamma = 0 (34)
+    return PiecewiseLinearTrajectory(times, poses, blend_s=blend_s, blend_shape=blend_shape)
+
+
+def load_csv_trajectory(
+    path: str | Path,
+    *,
+    derivatives: Literal["piecewise", "finite_difference"] = "piecewise",
+    blend_s: float = 0.0,
+    blend_shape: BlendShape = "parabolic",
+) -> WorkspaceTrajectory:
+    """A trajectory from a CSV file with header ``t,X,Y,Z,alpha,beta,gamma`` (s, m, rad).
+
+    Lines starting with ``#`` are comments. ``derivatives="piecewise"`` (default): the rows are
+    knots of a piecewise-linear path with its exact derivatives (corner handling and
+    ``blend_s`` as :class:`PiecewiseLinearTrajectory`). ``"finite_difference"``: the rows are
+    samples of a smooth path; rates and accelerations by second-order finite differences, all
+    three linearly interpolated between rows (:class:`SampledTrajectory`; ``blend_s`` must be 0).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise TrajectoryError(f"trajectory file '{p}': cannot be read ({exc.strerror})") from exc
+    lines = [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+    lines = [(n, line) for n, line in lines if not line.lstrip().startswith("#")]
+    if not lines:
+        raise TrajectoryError(f"trajectory file '{p}': empty (header {','.join(CSV_COLUMNS)})")
+    rows = list(csv.reader(line for _, line in lines))
+    header = tuple(c.strip() for c in rows[0])
+    if header != CSV_COLUMNS:
+        raise TrajectoryError(
+            f"trajectory file '{p}' line {lines[0][0]}: header {','.join(header)!r} "
+            f"must be {','.join(CSV_COLUMNS)!r}"
+        )
+    data: list[list[float]] = []
+    for (line_no, _), row in zip(lines[1:], rows[1:], strict=True):
+        if len(row) != len(CSV_COLUMNS):
+            raise TrajectoryError(
+                f"trajectory file '{p}' line {line_no}: {len(row)} columns, expected "
+                f"{len(CSV_COLUMNS)}"
+            )
+        values = []
+        for name, cell in zip(CSV_COLUMNS, row, strict=True):
+            try:
+                value = float(cell)
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                raise TrajectoryError(
+                    f"trajectory file '{p}' line {line_no}: column {name} = {cell.strip()!r} "
+                    "is not a finite number"
+                )
+            values.append(value)
+        data.append(values)
+    if not data:
+        raise TrajectoryError(f"trajectory file '{p}': no data rows after the header")
+    arr = np.array(data)
+    try:
+        if derivatives == "piecewise":
+            return PiecewiseLinearTrajectory(
+                arr[:, 0], arr[:, 1:], blend_s=blend_s, blend_shape=blend_shape
+            )
+        if derivatives == "finite_difference":
+            if blend_s != 0.0:
+                raise TrajectoryError(
+                    f"blend_s: value {blend_s!r} must be 0 with finite differences"
+                )
+            return SampledTrajectory.from_finite_differences(arr[:, 0], arr[:, 1:])
+    except TrajectoryError as exc:
+        raise TrajectoryError(f"trajectory file '{p}': {exc}") from None
+    raise TrajectoryError(
+        f"derivatives: value {derivatives!r} is not one of ('piecewise', 'finite_difference')"
+    )
+
+
+# --- joint space ----------------------------------------------------------------------------------
+class JointTrajectory:
+    """Desired leg lengths q^d (m) and their derivatives from a workspace trajectory."""
+
+    def __init__(self, workspace: WorkspaceTrajectory, kinematics: Kinematics) -> None:
+        self._workspace = workspace
+        self._kinematics = kinematics
+
+    @property
+    def workspace(self) -> WorkspaceTrajectory:
+        return self._workspace
+
+    def sample(self, t_s: float) -> Sample:
+        """``(q^d, q_dot^d, q_ddot^d)`` (6,) each, by ``Kinematics.leg_rates`` (about 0.1 ms)."""
+        pose, rate, accel = self._workspace.sample(t_s)
+        q, q_dot, q_ddot = self._kinematics.leg_rates(pose, rate, accel)
+        return q.copy(), q_dot.copy(), q_ddot.copy()
+
+    def tabulate(
+        self,
+        period_s: float,
+        end_s: float,
+        *,
+        stroke_m: tuple[float, float] | None = None,
+    ) -> JointTable:
+        """Precompute samples at ``start_s + k period_s`` for ``k = 0 .. round(...)``, to ``end_s``.
+
+        With ``stroke_m = (min, max)`` a desired length outside the stroke is refused, naming
+        the leg, the time, the length and the limit.
+        """
+        period = _finite("period_s", period_s)
+        if period <= 0:
+            raise TrajectoryError(f"period_s: value {period_s!r} must be > 0")
+        start = self._workspace.start_s
+        end = _finite("end_s", end_s)
+        if end < start:
+            raise TrajectoryError(f"end_s: value {end_s!r} is before the start {start!r} s")
+        n = math.floor((end - start) / period + 1e-9) + 1
+        times = start + period * np.arange(n)
+        q = np.empty((n, 6))
+        q_dot = np.empty((n, 6))
+        q_ddot = np.empty((n, 6))
+        for k, t in enumerate(times):
+            q[k], q_dot[k], q_ddot[k] = self.sample(float(t))
+        if stroke_m is not None:
+            lo, hi = stroke_m
+            for bound, bad in ((lo, q < lo), (hi, q > hi)):
+                if bad.any():
+                    k, leg = (int(x) for x in np.argwhere(bad)[0])
+                    raise TrajectoryError(
+                        f"desired length of leg {leg + 1} at t = {times[k]:.6g} s is "
+                        f"{q[k, leg]:.6f} m, outside the stroke limit {bound} m"
+                    )
+        return JointTable(start, period, q, q_dot, q_ddot)
+
+
+class JointTable:
+    """Joint trajectory precomputed at the control period: row k is time ``start + k period``.
+
+    Arrays are read-only. :meth:`desired` gives row k as one :class:`Desired` per leg, built once
+    at construction so that a control cycle only indexes a tuple.
+    """
+
+    def __init__(
+        self,
+        start_s: float,
+        period_s: float,
+        q_m: FloatArray,
+        q_dot_m_s: FloatArray,
+        q_ddot_m_s2: FloatArray,
+    ) -> None:
+        self.start_s = float(start_s)
+        self.period_s = float(period_s)
+        self.q_m = _frozen(q_m)
+        self.q_dot_m_s = _frozen(q_dot_m_s)
+        self.q_ddot_m_s2 = _frozen(q_ddot_m_s2)
+        self.times_s = _frozen(self.start_s + self.period_s * np.arange(len(self.q_m)))
+        self._desired = tuple(
+            tuple(Desired(*leg) for leg in zip(qk, qdk, qddk, strict=True))
+            for qk, qdk, qddk in zip(
+                self.q_m.tolist(), self.q_dot_m_s.tolist(), self.q_ddot_m_s2.tolist(), strict=True
+            )
+        )
+
+    def __len__(self) -> int:
+        return len(self._desired)
+
+    def index(self, t_s: float) -> int:
+        """Row nearest to ``t_s`` (refused outside the table)."""
+        k = round((t_s - self.start_s) / self.period_s) if math.isfinite(t_s) else -1
+        if not 0 <= k < len(self._desired):
+            raise TrajectoryError(
+                f"time t_s = {t_s!r} s outside the table {self.start_s!r} .. "
+                f"{float(self.times_s[-1])!r} s"
+            )
+        return k
+
+    def at(self, k: int) -> Sample:
+        """Row k: ``(q^d, q_dot^d, q_ddot^d)`` as read-only (6,) views."""
+        return self.q_m[k], self.q_dot_m_s[k], self.q_ddot_m_s2[k]
+
+    def sample(self, t_s: float) -> Sample:
+        """The row nearest to ``t_s``."""
+        return self.at(self.index(t_s))
+
+    def desired(self, k: int) -> tuple[Desired, ...]:
+        """Row k as one :class:`Desired` per leg."""
+        return self._desired[k]
+
+
+# --- helpers --------------------------------------------------------------------------------------
+def _finite(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise TrajectoryError(f"{name}: value {value!r} must be a finite number")
+    return float(value)
+
+
+def _pose_array(name: str, pose: ArrayLike) -> FloatArray:
+    arr = np.array(pose, dtype=float)
+    if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+        raise TrajectoryError(
+            f"{name}: value {np.asarray(pose).tolist()!r} must be 6 finite numbers "
+            "[X, Y, Z, alpha, beta, gamma]"
+        )
+    return arr
+
+
+def _knots(times_s: ArrayLike, poses: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    t = np.array(times_s, dtype=float).reshape(-1)
+    p = np.array(poses, dtype=float)
+    if len(t) == 0 or p.shape != (len(t), 6):
+        raise TrajectoryError(
+            f"poses: shape {p.shape} must be ({len(t)}, 6) for {len(t)} times (at least one)"
+        )
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+        raise TrajectoryError("times_s and poses must be finite")
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        k = int(np.argmax(steps <= 0))
+        raise TrajectoryError(
+            f"times_s must increase strictly: t[{k + 1}] = {t[k + 1]!r} s "
+            f"follows t[{k}] = {t[k]!r} s"
+        )
+    return t, p
+
+
+def _rows(name: str, values: ArrayLike, n: int) -> FloatArray:
+    arr = np.array(values, dtype=float)
+    if arr.shape != (n, 6) or not np.all(np.isfinite(arr)):
+        raise TrajectoryError(f"{name}: shape {arr.shape} must be ({n}, 6), all finite")
+    return arr
+
+
+def _frozen(a: ArrayLike) -> FloatArray:
+    arr = np.array(a, dtype=float)
+    arr.setflags(write=False)
+    return arr
