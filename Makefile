@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint bench-plant clean
+.PHONY: demo test bench-plant bench-loop bench-codec clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,6 +18,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check hil plant_emulator tests benchmarks
 	$(BIN)/pytest -q
+
+bench-loop: $(STAMP)
+	$(BIN)/python -m benchmarks.loop_bench
+
+bench-codec: $(STAMP)
+	$(BIN)/python -m benchmarks.codec_bench
 
 bench-plant: $(STAMP)
 	$(BIN)/python -m benchmarks.plant_bench

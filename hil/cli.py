@@ -16,6 +16,7 @@ from hil.errors import HilError
 from hil.protocol.busload import bus_load, format_report
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import load_profile, shipped_profile_names
+from plant_emulator.errors import PlantError
 
 EXIT_OK = 0
 EXIT_PROBLEM = 1
@@ -90,9 +91,113 @@ def _run_busload(args: argparse.Namespace) -> int:
     return status
 
 
+def _add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """python-can's own conventions: an interface name and a channel."""
+    parser.add_argument(
+        "--interface", default="virtual", help="python-can interface (default: virtual)"
+    )
+    parser.add_argument(
+        "--channel",
+        default=None,
+        help="python-can channel, e.g. vcan0 or can0 (default: a fresh virtual channel)",
+    )
+
+
+def _key_value(text: str) -> tuple[str, object]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    value: object = raw
+    for conv in (int, float):
+        try:
+            value = conv(raw)
+            break
+        except ValueError:
+            continue
+    return key.strip(), value
+
+
+def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of every command that closes the loop."""
+    parser.add_argument("--controller", default="fafs", help="controller name (default: fafs)")
+    parser.add_argument(
+        "--set",
+        dest="controller_config",
+        type=_key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="controller setting, repeatable (e.g. --set coupling=normalized --set q0_m=3.1538)",
+    )
+    parser.add_argument(
+        "--profile",
+        default=None,
+        metavar="NAME|PATH",
+        help="bus profile (default: fd-1M-8M, 1 kHz)",
+    )
+    parser.add_argument(
+        "--rate-hz",
+        type=_positive_float,
+        metavar="R",
+        help="override the profile's control rate, Hz",
+    )
+    parser.add_argument(
+        "--duration-s", type=_positive_float, default=6.0, help="run length, s (default 6)"
+    )
+    parser.add_argument("--params", metavar="FILE", help="platform parameter file")
+    parser.add_argument(
+        "--blend-s",
+        type=float,
+        default=0.05,
+        help="corner blend of the trajectory, s (0: exact corners; default 0.05)",
+    )
+    parser.add_argument("--substeps", type=int, default=2, help="plant RK4 substeps per period")
+    _add_bus_arguments(parser)
+
+
+def _loop_config(args: argparse.Namespace) -> object:
+    from hil.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig
+
+    return LoopConfig(
+        controller=args.controller,
+        controller_config=dict(args.controller_config),
+        profile=args.profile or DEFAULT_PROFILE,
+        rate_hz=args.rate_hz,
+        duration_s=args.duration_s,
+        params_path=args.params,
+        blend_s=args.blend_s,
+        substeps=args.substeps,
+        bus=BusConfig(interface=args.interface, channel=args.channel),
+    )
+
+
+def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "demo",
+        help="the paper's trajectory over CAN in lock-step, against Table 2",
+        description=(
+            "Run the paper's trajectory with a controller in lock-step over the bus and write "
+            "results.json, table2.md, stats.json, run.mcap and the figures to --out."
+        ),
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    _add_loop_arguments(parser)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.demo import run_demo
+
+    run_demo(_loop_config(args), Path(args.out), plots=not args.no_plots)  # type: ignore[arg-type]
+    return EXIT_OK
+
+
 _Adder = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "busload": (_add_busload, _run_busload),
+    "demo": (_add_demo, _run_demo),
 }
 
 
@@ -112,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     _, run = _COMMANDS[args.command]
     try:
         return run(args)
-    except HilError as exc:
+    except (HilError, PlantError) as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

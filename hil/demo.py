@@ -1,0 +1,56 @@
+"""``hil demo``: the paper's trajectory, closed over CAN in lock-step, against Table 2."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.lockstep import LoopConfig, RunResult, run_lockstep
+from hil.metrics import PAPER_TABLE2, comparison_markdown, within_factor
+from hil.plots import write_figures
+
+TARGET_FACTOR = 2.0
+
+
+def write_results(path: Path, tables: dict[str, dict[str, float]]) -> None:
+    path.write_text(json.dumps(tables, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+
+
+def run_demo(cfg: LoopConfig, out_dir: Path, *, plots: bool = True) -> dict[str, Any]:
+    """Run, then write results.json, the MCAP log, the figures and a summary; returns figures."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.record_path is None:
+        cfg.record_path = out_dir / "run.mcap"
+    t0 = time.perf_counter()
+    result: RunResult = run_lockstep(cfg)
+    wall_run = time.perf_counter() - t0
+    table = result.log.table2()
+    name = cfg.controller
+    write_results(out_dir / "results.json", {name: table})
+    paper = PAPER_TABLE2.get(name)
+    md = comparison_markdown({name: table})
+    (out_dir / "table2.md").write_text(md + "\n", encoding="utf-8")
+    figures = write_figures({name: result.log}, out_dir) if plots else []
+    stats = dict(result.stats)
+    stats["wall_run_s"] = round(wall_run, 3)
+    stats["wall_total_s"] = round(time.perf_counter() - t0, 3)
+    stats["profile"] = result.profile.name
+    stats["rate_hz"] = result.profile.rate_hz
+    (out_dir / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
+    print(
+        f"controller {name}, profile {result.profile.name} at {result.profile.rate_hz:g} Hz, "
+        f"{stats['cycles']} cycles, {stats['frames_on_bus']} frames on the bus, "
+        f"{stats['frames_recorded']} recorded"
+    )
+    print(md)
+    if paper is not None:
+        misses = within_factor(table, paper, TARGET_FACTOR)
+        verdict = "all rows" if not misses else f"misses: {', '.join(misses)}"
+        print(f"within a factor {TARGET_FACTOR:g} of the paper: {verdict}")
+    print(
+        f"wrote {out_dir}/results.json, table2.md, stats.json, {cfg.record_path.name}, "
+        f"{len(figures)} figures; run {wall_run:.1f} s, total {stats['wall_total_s']:.1f} s"
+    )
+    return {"table": table, "stats": stats, "figures": figures, "result": result}

@@ -1,0 +1,305 @@
+"""Lock-step closed loop in one process: controller node, emulator node, recorder tap.
+
+Each participant owns its own python-can ``Bus`` on the configured interface and channel
+(python-can's ``virtual`` by default; ``socketcan`` on vcan0 works unchanged). The simulated
+clock is the cycle counter: the master sends SYNC k, every node reacts to what it received
+until the bus is quiet, the controller's deadline hook runs, and only then SYNC k+1 goes out.
+Nothing reads the wall clock, so the frames are bit-identical from run to run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil.controller_node import ControllerNode
+from hil.controllers.base import LegUnit, make_leg_units
+from hil.protocol.busload import check_budget
+from hil.protocol.codec import Decoded, Protocol
+from hil.protocol.profiles import Profile, load_profile
+from hil.record import McapRecorder
+from hil.runlog import RunLog
+from hil.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
+from plant_emulator.drive import DrivenPlant
+from plant_emulator.node import EmulatorNode
+from plant_emulator.params import PlatformParams, load_params
+from plant_emulator.plant import Plant
+
+DEFAULT_PROFILE = "fd-1M-8M"
+GAIN_KEYS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
+_channel_ids = itertools.count()
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one)."""
+
+    interface: str = "virtual"
+    channel: str | None = None
+
+    def open(
+        self,
+        *,
+        fd: bool,
+        can_filters: list[dict[str, Any]] | None = None,
+        receive_own_messages: bool = False,
+    ) -> can.BusABC:
+        channel = self.channel
+        if channel is None:
+            channel = f"stewart-hil-{os.getpid()}-{next(_channel_ids)}"
+            object.__setattr__(self, "channel", channel)
+        kwargs: dict[str, Any] = {"fd": fd, "receive_own_messages": receive_own_messages}
+        if self.interface == "virtual":
+            kwargs["preserve_timestamps"] = True  # simulated time stamps: deterministic logs
+            # python-can filters a virtual bus in software, inside recv(): a frame that does
+            # not match makes recv(timeout=0) return None although more frames wait, which
+            # would end a lock-step drain early. Filters only save wake-ups where a kernel
+            # applies them (SocketCAN); here every node checks identifiers itself anyway.
+            can_filters = None
+        return can.Bus(interface=self.interface, channel=channel, can_filters=can_filters, **kwargs)
+
+
+@dataclass
+class LoopConfig:
+    controller: str = "fafs"
+    controller_config: Mapping[str, object] = field(default_factory=dict)
+    profile: str | Path = DEFAULT_PROFILE
+    rate_hz: float | None = None  # None: the profile's rate
+    duration_s: float = 6.0
+    params_path: str | Path | None = None
+    blend_s: float = 0.05
+    substeps: int = 2
+    bus: BusConfig = field(default_factory=BusConfig)
+    record_path: Path | None = None
+    trajectory: WorkspaceTrajectory | None = None  # None: the paper's, eqs. (30)-(34)
+    initial_pose: Sequence[float] | None = None  # None: at rest at the trajectory's start
+
+
+@dataclass
+class RunResult:
+    config: LoopConfig
+    profile: Profile
+    log: RunLog
+    frames: dict[int, list[bytes]]  # per identifier, the payloads in bus order (recorder tap)
+    stats: dict[str, Any]
+
+    def digest(self) -> dict[int, str]:
+        """sha256 of each identifier's payload sequence (for determinism checks)."""
+        return {
+            fid: hashlib.sha256(b"".join(p for p in payloads)).hexdigest()
+            for fid, payloads in sorted(self.frames.items())
+        }
+
+
+class RecorderTap:
+    """A passive participant with its own bus: sees every frame, records raw and decoded."""
+
+    def __init__(
+        self, bus: can.BusABC, protocol: Protocol, recorder: McapRecorder | None, bus_name: str
+    ) -> None:
+        self.bus = bus
+        self.decoder = protocol.decoder()
+        self.recorder = recorder
+        self.bus_name = bus_name
+        self.frames: dict[int, list[bytes]] = {}
+        self.count = 0
+        self._units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
+
+    def handle(self, msg: can.Message) -> None:
+        self.count += 1
+        self.frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
+        if self.recorder is None:
+            return
+        self.recorder.record_frame(self.bus_name, msg)
+        result = self.decoder.decode(msg)
+        if isinstance(result, Decoded):
+            self.recorder.record_signals(
+                f"/can/{self.bus_name}/{result.name}",
+                msg.timestamp,
+                {k: float(v) for k, v in result.values.items()},
+                self._units.get(result.name),
+            )
+
+
+def build_trajectory(cfg: LoopConfig) -> WorkspaceTrajectory:
+    return cfg.trajectory if cfg.trajectory is not None else paper_trajectory(blend_s=cfg.blend_s)
+
+
+Injector = Callable[[int], Sequence[can.Message]]
+
+
+def run_lockstep(
+    cfg: LoopConfig,
+    *,
+    progress: Callable[[int], None] | None = None,
+    injector: Injector | None = None,
+) -> RunResult:
+    """Run the closed loop in lock-step for ``cfg.duration_s``; returns the log and the frames.
+
+    ``injector(cycle)`` (tests, fault injection) returns frames that a foreign node sends on
+    the bus right after SYNC ``cycle``, from a bus of its own.
+    """
+    profile = load_profile(cfg.profile)
+    if cfg.rate_hz is not None:
+        profile = profile.replace(rate_hz=cfg.rate_hz)
+    protocol = Protocol.load()
+    check_budget(profile, protocol=protocol)
+    period = profile.period_s
+    params: PlatformParams = load_params(cfg.params_path)
+    plant = Plant(params, substeps=cfg.substeps)
+    workspace = build_trajectory(cfg)
+    table = JointTrajectory(workspace, plant.kinematics).tabulate(
+        period,
+        workspace.start_s + cfg.duration_s,
+        stroke_m=(params.stroke_min_m, params.stroke_max_m),
+    )
+    n = len(table)
+    desired = [table.desired(k) for k in range(n)]
+    start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
+    plant.set_state(np.asarray(start, dtype=float))
+    driven = DrivenPlant(plant)
+    units: list[LegUnit] = make_leg_units(cfg.controller, cfg.controller_config, period_s=period)
+
+    pose = np.zeros((n, 6))
+    applied = np.zeros((n, 6))
+    force = np.zeros((n, 6))
+    coupling = np.ones((n, 6))
+    gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
+
+    def on_truth(cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
+        if cycle < n:
+            pose[cycle] = p
+            applied[cycle] = f_applied
+            if recorder is not None:
+                recorder.record_signals(
+                    "/emulator/truth",
+                    t_s,
+                    dict(zip(("X", "Y", "Z", "alpha", "beta", "gamma"), p.tolist(), strict=True)),
+                    {"X": "m", "Y": "m", "Z": "m", "alpha": "rad", "beta": "rad", "gamma": "rad"},
+                )
+
+    def on_command(cycle: int, leg: int, f: float, unit: LegUnit) -> None:
+        if cycle < n:
+            force[cycle, leg - 1] = f
+            state = unit.state()
+            coupling[cycle, leg - 1] = state.get("c", 1.0)
+            for key in GAIN_KEYS:
+                if key in state:
+                    gains[key][cycle, leg - 1] = state[key]
+
+    recorder = None
+    if cfg.record_path is not None:
+        recorder = McapRecorder(
+            cfg.record_path,
+            metadata={
+                "controller": cfg.controller,
+                "controller_config": repr(dict(cfg.controller_config)),
+                "profile": profile.name,
+                "rate_hz": str(profile.rate_hz),
+                "duration_s": str(cfg.duration_s),
+                "params": params.source,
+                "interface": cfg.bus.interface,
+                "mode": "lock-step",
+            },
+            dbc_text=Path(protocol.source).read_text(encoding="utf-8"),
+        )
+    buses: list[can.BusABC] = []
+    try:
+        controller = ControllerNode(
+            dict(enumerate(units, start=1)),
+            desired,
+            bus=None,  # type: ignore[arg-type]
+            protocol=protocol,
+            fd=profile.fd,
+            period_s=period,
+            force_limit_n=params.drive.force_limit_n,
+            on_command=on_command,
+        )
+        emulator = EmulatorNode(
+            driven,
+            None,
+            protocol,
+            fd=profile.fd,
+            period_s=period,
+            on_truth=on_truth,  # type: ignore[arg-type]
+        )
+        # the units' exchange frames reach the co-hosted neighbours through the bus: loopback on
+        controller.bus = cfg.bus.open(
+            fd=profile.fd, can_filters=controller.can_filters(), receive_own_messages=True
+        )
+        buses.append(controller.bus)
+        emulator.bus = cfg.bus.open(fd=profile.fd, can_filters=emulator.can_filters())
+        buses.append(emulator.bus)
+        tap = RecorderTap(cfg.bus.open(fd=profile.fd), protocol, recorder, cfg.bus.interface)
+        buses.append(tap.bus)
+        foreign = cfg.bus.open(fd=profile.fd) if injector is not None else None
+        if foreign is not None:
+            buses.append(foreign)
+        participants = (
+            (controller.bus, controller.handle),
+            (emulator.bus, emulator.handle),
+            (tap.bus, tap.handle),
+        )
+
+        def drain() -> None:
+            busy = True
+            while busy:
+                busy = False
+                for bus, handle in participants:
+                    while (msg := bus.recv(timeout=0)) is not None:
+                        handle(msg)
+                        busy = True
+
+        for k in range(n):
+            controller.send_sync(k)
+            if foreign is not None and injector is not None:
+                for msg in injector(k):
+                    foreign.send(msg)
+            drain()
+            controller.on_deadline()
+            drain()
+            if progress is not None:
+                progress(k)
+        q = np.array([plant.kinematics.inverse(p) for p in pose])
+        pose_desired = np.array([workspace.sample(float(t))[0] for t in table.times_s])
+        log = RunLog(
+            table.times_s.copy(),
+            pose,
+            pose_desired,
+            q,
+            np.array(table.q_m),
+            force,
+            coupling,
+            gains={k: v for k, v in gains.items() if np.any(v)},
+        )
+        stats = {
+            "cycles": n,
+            "frames_on_bus": tap.count,
+            "frames_recorded": (
+                recorder.frames_recorded.get(cfg.bus.interface, 0) if recorder else 0
+            ),
+            "controller_rejections": dict(controller.rejections),
+            "emulator_rejection_reasons": {
+                r.value: c for r, c in emulator.decoder.rejections.items()
+            },
+            "controller_unexpected": controller.unexpected,
+            "emulator_rejections": len(emulator.rejected),
+            "emulator_missing_commands": dict(emulator.missing_commands),
+            "ports": {leg: vars(p.stats) for leg, p in controller.ports.items()},
+            "drive_saturations": driven.drives.saturated_count.tolist(),
+            "lost_frames_controller": controller.decoder.lost_frames,
+        }
+        return RunResult(cfg, profile, log, tap.frames, stats)
+    finally:
+        for bus in buses:
+            bus.shutdown()
+        if recorder is not None:
+            recorder.close()
