@@ -151,12 +151,22 @@ def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.05,
         help="corner blend of the trajectory, s (0: exact corners; default 0.05)",
     )
+    parser.add_argument(
+        "--trajectory",
+        metavar="CSV",
+        help="workspace trajectory file (columns t,X,Y,Z,alpha,beta,gamma; default: the paper's)",
+    )
     parser.add_argument("--substeps", type=int, default=2, help="plant RK4 substeps per period")
     _add_bus_arguments(parser)
 
 
 def _loop_config(args: argparse.Namespace) -> object:
     from hil.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig
+    from hil.trajectory import load_csv_trajectory
+
+    trajectory = (
+        load_csv_trajectory(args.trajectory, blend_s=args.blend_s) if args.trajectory else None
+    )
 
     return LoopConfig(
         controller=args.controller,
@@ -168,6 +178,7 @@ def _loop_config(args: argparse.Namespace) -> object:
         blend_s=args.blend_s,
         substeps=args.substeps,
         bus=BusConfig(interface=args.interface, channel=args.channel),
+        trajectory=trajectory,
     )
 
 

@@ -25,6 +25,7 @@ from hil.controllers.base import LegUnit, make_leg_units
 from hil.protocol.busload import check_budget
 from hil.protocol.codec import Decoded, Protocol
 from hil.protocol.profiles import Profile, load_profile
+from hil.protocol.schedule import heartbeat_due
 from hil.record import McapRecorder
 from hil.runlog import RunLog
 from hil.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
@@ -229,7 +230,8 @@ def run_lockstep(
             protocol,
             fd=profile.fd,
             period_s=period,
-            on_truth=on_truth,  # type: ignore[arg-type]
+            on_truth=on_truth,
+            heartbeat_due=lambda leg, cycle: heartbeat_due(profile, leg, cycle),  # type: ignore[arg-type]
         )
         # the units' exchange frames reach the co-hosted neighbours through the bus: loopback on
         controller.bus = cfg.bus.open(

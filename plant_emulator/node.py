@@ -26,6 +26,8 @@ from plant_emulator.drive import DrivenPlant
 
 STATUS_OPERATION_ENABLED = 0x27
 """CiA 402 statusword low byte of 'operation enabled' (drive state machine comes with #7)."""
+NMT_OPERATIONAL = 0x05
+"""CANopen heartbeat state 'operational'."""
 MODE_CST = 10
 """CiA 402 mode 'cyclic synchronous torque/force'."""
 
@@ -45,6 +47,7 @@ class EmulatorNode:
         period_s: float,
         legs: tuple[int, ...] = (1, 2, 3, 4, 5, 6),
         on_truth: TruthHook | None = None,
+        heartbeat_due: Callable[[int, int], bool] | None = None,
     ) -> None:
         self.driven = driven
         self.bus = bus
@@ -54,6 +57,7 @@ class EmulatorNode:
         self.period_s = period_s
         self.legs = legs
         self.on_truth = on_truth
+        self.heartbeat_due = heartbeat_due  # (leg, cycle) -> send the heartbeat now
         self.cycle = -1
         self.sim_time_s = 0.0
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
@@ -121,4 +125,11 @@ class EmulatorNode:
             msg.timestamp = self.sim_time_s
             self.bus.send(msg)
             self.frames_sent += 1
+        if self.heartbeat_due is not None:
+            for leg in self.legs:
+                if self.heartbeat_due(leg, cycle):
+                    hb = self.protocol.encode_heartbeat(leg, state=NMT_OPERATIONAL)
+                    hb.timestamp = self.sim_time_s
+                    self.bus.send(hb)
+                    self.frames_sent += 1
         self.driven.advance(self.period_s)

@@ -40,17 +40,23 @@ def test_lockstep_classical_profile_is_deterministic_and_uses_its_frames() -> No
     proto = Protocol.load()
     names = {proto.by_id(fid).name for fid in a.frames}  # type: ignore[union-attr]
     assert names == {"SYNC"} | {
-        f"{m}_{i}" for m in ("FEEDBACK", "EXCHANGE", "COMMAND") for i in range(1, 7)
+        f"{m}_{i}" for m in ("FEEDBACK", "EXCHANGE", "COMMAND", "HEARTBEAT") for i in range(1, 7)
     }
     n = a.stats["cycles"]
-    assert all(len(p) == n for p in a.frames.values())
-    assert a.stats["frames_on_bus"] == 19 * n
+    cyclic = {f: p for f, p in a.frames.items() if not proto.by_id(f).name.startswith("HEART")}  # type: ignore[union-attr]
+    assert all(len(p) == n for p in cyclic.values())
+    # heartbeats at 10 Hz per drive: every 25th cycle at 250 Hz
+    beats = [len(p) for f, p in a.frames.items() if f not in cyclic]
+    assert all(n // 25 <= b <= n // 25 + 1 for b in beats) and len(beats) == 6
+    assert a.stats["frames_on_bus"] == 19 * n + sum(beats)
 
 
 def test_every_cycle_carries_the_fd_schedule(fd_run: RunResult) -> None:
     proto = Protocol.load()
     names = {proto.by_id(fid).name for fid in fd_run.frames}  # type: ignore[union-attr]
-    assert names == {"SYNC_FD"} | {f"{m}_{i}" for m in ("FEEDBACK_FD", "UNIT") for i in range(1, 7)}
+    assert names == {"SYNC_FD"} | {
+        f"{m}_{i}" for m in ("FEEDBACK_FD", "UNIT", "HEARTBEAT") for i in range(1, 7)
+    }
     assert fd_run.stats["emulator_missing_commands"] == {}
     for port in fd_run.stats["ports"].values():
         assert port == {

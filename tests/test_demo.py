@@ -52,7 +52,9 @@ def test_demo_log_holds_every_frame_raw_and_decoded(demo_dir: Path) -> None:
             for cid, ch in summary.channels.items()
         }
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert counts["/can/virtual/frames"] == stats["frames_on_bus"] == 13 * stats["cycles"]
+    beats = sum(v for k, v in counts.items() if k.startswith("/can/virtual/HEARTBEAT_"))
+    assert beats >= 6  # 10 Hz per drive over 1.2 s
+    assert counts["/can/virtual/frames"] == stats["frames_on_bus"] == 13 * stats["cycles"] + beats
     decoded = sum(
         v for k, v in counts.items() if k.startswith("/can/virtual/") and k != "/can/virtual/frames"
     )
