@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench-plant bench-loop bench-codec clean
+.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -15,9 +15,21 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/hil demo --out out/demo
 
+# Fast tier (ruff + pytest on python-can's virtual bus), then the SocketCAN tier on real vcan
+# (natively where the kernel has vcan, otherwise in a QEMU microVM; see tools/vcan/README.md).
 test: $(STAMP)
-	$(BIN)/ruff check hil plant_emulator tests benchmarks
+	bash tools/vcan/install.sh
+	$(BIN)/ruff check hil plant_emulator tests benchmarks tools
 	$(BIN)/pytest -q
+	bash tools/vcan/run-tier.sh
+
+test-fast: $(STAMP)
+	$(BIN)/ruff check hil plant_emulator tests benchmarks tools
+	$(BIN)/pytest -q
+
+test-socketcan: $(STAMP)
+	bash tools/vcan/install.sh
+	bash tools/vcan/run-tier.sh
 
 bench-loop: $(STAMP)
 	$(BIN)/python -m benchmarks.loop_bench

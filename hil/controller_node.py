@@ -34,14 +34,20 @@ from hil.protocol.codec import (
     EXCHANGE,
     FEEDBACK,
     FEEDBACK_FD,
+    HEARTBEAT,
+    NMT,
     SYNC,
     SYNC_FD,
     UNIT,
+    UNIT_HEARTBEAT,
     Decoded,
     Protocol,
 )
 
 MODE_CST = 10  # CiA 402 cyclic synchronous torque (force) mode
+NMT_START = 0x01
+NMT_OPERATIONAL = 0x05
+
 CONTROLWORD_ENABLE_OPERATION = 0x0F
 
 CycleHook = Callable[[int, int, float, LegUnit], None]
@@ -151,8 +157,24 @@ class ControllerNode:
             for leg in range(1, leg_count + 1)
         }
         self.leg_count = leg_count
+        self._nmt_id = protocol.message(NMT).frame_id
+        self.started = False
+        self.present: set[str] = set()  # nodes whose heartbeat answered the NMT start
+        self._heartbeats = {
+            protocol.message(HEARTBEAT.format(leg=leg)).frame_id: f"DRIVE_{leg}"
+            for leg in range(1, leg_count + 1)
+        }
+        self._heartbeats.update(
+            {
+                protocol.message(UNIT_HEARTBEAT.format(leg=leg)).frame_id: f"LEG_UNIT_{leg}"
+                for leg in range(1, leg_count + 1)
+                if leg not in self.ports
+            }
+        )
+        self.expected_nodes = frozenset(self._heartbeats.values())
         self._listened = frozenset(
-            {self._sync_id, *self._feedback, *self._exchange, *self._command_ids}
+            {self._sync_id, *self._feedback, *self._exchange, *self._command_ids, self._nmt_id}
+            | (set(self._heartbeats) if sync_master else set())
         )
 
     # --- bus plumbing ------------------------------------------------------------------------
@@ -162,14 +184,38 @@ class ControllerNode:
         The node's bus must receive its own frames (``receive_own_messages=True``): a unit's
         exchange reaches a neighbour hosted in the same process through the bus, like any other.
         """
-        ids = {self._sync_id, *self._feedback, *self._exchange}
+        ids = {self._nmt_id, self._sync_id, *self._feedback, *self._exchange}
         if self.sync_master:
-            ids |= set(self._command_ids)
+            ids |= set(self._command_ids) | set(self._heartbeats)
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
 
     def _send(self, msg: can.Message) -> None:
         msg.timestamp = max(self.cycle, 0) * self.period_s
         self.bus.send(msg)
+
+    # --- start-up handshake ------------------------------------------------------------------
+    def start_network(self) -> None:
+        """Master: NMT 'start all nodes' (repeat it until :meth:`network_ready`); the master's
+        own units answer like every other node."""
+        if not self.sync_master:
+            raise ConfigError("start_network: this controller node is not the SYNC master")
+        self._send(self.protocol.encode(NMT, {"command": NMT_START, "node_id": 0}))
+        self._announce()
+
+    def network_ready(self) -> bool:
+        return self.expected_nodes <= self.present
+
+    def missing_nodes(self) -> list[str]:
+        return sorted(self.expected_nodes - self.present)
+
+    def _announce(self) -> None:
+        if self.started:
+            return
+        self.started = True
+        for leg in self.ports:
+            self._send(
+                self.protocol.encode(UNIT_HEARTBEAT.format(leg=leg), {"state": NMT_OPERATIONAL})
+            )
 
     # --- SYNC master -------------------------------------------------------------------------
     def send_sync(self, cycle: int) -> None:
@@ -195,6 +241,15 @@ class ControllerNode:
             self.rejections[result.reason.value] += 1
             if len(self.rejected) < 1000:
                 self.rejected.append(str(result))
+            return
+        if fid == self._nmt_id:
+            if not self.sync_master and result.values["command"] == NMT_START:
+                self._announce()
+            return
+        node = self._heartbeats.get(fid)
+        if node is not None:
+            if result.values["state"] == NMT_OPERATIONAL:
+                self.present.add(node)
             return
         if fid == self._sync_id:
             if not self.sync_master:

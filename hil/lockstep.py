@@ -20,17 +20,19 @@ from typing import Any
 import can
 import numpy as np
 
-from hil.controller_node import ControllerNode
-from hil.controllers.base import LegUnit, make_leg_units
+from hil.controller_node import ControllerNode, CycleHook
+from hil.controllers.base import Desired, LegUnit, make_leg_units
+from hil.errors import HilError
 from hil.protocol.busload import check_budget
 from hil.protocol.codec import Decoded, Protocol
 from hil.protocol.profiles import Profile, load_profile
 from hil.protocol.schedule import heartbeat_due
 from hil.record import McapRecorder
 from hil.runlog import RunLog
-from hil.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
+from hil.trajectory import JointTable, JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
-from plant_emulator.node import EmulatorNode
+from plant_emulator.kinematics import Kinematics
+from plant_emulator.node import EmulatorNode, TruthHook
 from plant_emulator.params import PlatformParams, load_params
 from plant_emulator.plant import Plant
 
@@ -134,6 +136,99 @@ def build_trajectory(cfg: LoopConfig) -> WorkspaceTrajectory:
     return cfg.trajectory if cfg.trajectory is not None else paper_trajectory(blend_s=cfg.blend_s)
 
 
+@dataclass(frozen=True)
+class RunSetup:
+    """Everything a participant derives from the configuration, identically in every process."""
+
+    profile: Profile
+    protocol: Protocol
+    params: PlatformParams
+    workspace: WorkspaceTrajectory
+    table: JointTable
+    desired: list[tuple[Desired, ...]]
+    start_pose: np.ndarray
+
+    @property
+    def period_s(self) -> float:
+        return self.profile.period_s
+
+    @property
+    def cycles(self) -> int:
+        return len(self.desired)
+
+
+def prepare(cfg: LoopConfig) -> RunSetup:
+    """Validate the configuration (bus budget included) and derive the run's fixed data."""
+    profile = load_profile(cfg.profile)
+    if cfg.rate_hz is not None:
+        profile = profile.replace(rate_hz=cfg.rate_hz)
+    protocol = Protocol.load()
+    check_budget(profile, protocol=protocol)
+    params = load_params(cfg.params_path)
+    workspace = build_trajectory(cfg)
+    kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
+    table = JointTrajectory(workspace, kinematics).tabulate(
+        profile.period_s,
+        workspace.start_s + cfg.duration_s,
+        stroke_m=(params.stroke_min_m, params.stroke_max_m),
+    )
+    start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
+    return RunSetup(
+        profile,
+        protocol,
+        params,
+        workspace,
+        table,
+        [table.desired(k) for k in range(len(table))],
+        np.asarray(start, dtype=float),
+    )
+
+
+def make_driven_plant(setup: RunSetup, cfg: LoopConfig) -> DrivenPlant:
+    plant = Plant(setup.params, substeps=cfg.substeps)
+    plant.set_state(setup.start_pose)
+    return DrivenPlant(plant)
+
+
+def make_emulator(
+    setup: RunSetup, driven: DrivenPlant, *, on_truth: TruthHook | None = None
+) -> EmulatorNode:
+    """The six drives (the caller attaches the bus)."""
+    profile = setup.profile
+    return EmulatorNode(
+        driven,
+        None,  # type: ignore[arg-type]
+        setup.protocol,
+        fd=profile.fd,
+        period_s=setup.period_s,
+        on_truth=on_truth,
+        heartbeat_due=lambda leg, cycle: heartbeat_due(profile, leg, cycle),
+    )
+
+
+def make_controller(
+    setup: RunSetup,
+    cfg: LoopConfig,
+    *,
+    legs: Sequence[int] = (1, 2, 3, 4, 5, 6),
+    sync_master: bool = True,
+    on_command: CycleHook | None = None,
+) -> ControllerNode:
+    """The leg units ``legs`` of controller ``cfg.controller`` (the caller attaches the bus)."""
+    units = make_leg_units(cfg.controller, cfg.controller_config, period_s=setup.period_s)
+    return ControllerNode(
+        {leg: units[leg - 1] for leg in legs},
+        setup.desired,
+        None,  # type: ignore[arg-type]
+        setup.protocol,
+        fd=setup.profile.fd,
+        period_s=setup.period_s,
+        force_limit_n=setup.params.drive.force_limit_n,
+        sync_master=sync_master,
+        on_command=on_command,
+    )
+
+
 Injector = Callable[[int], Sequence[can.Message]]
 
 
@@ -148,26 +243,17 @@ def run_lockstep(
     ``injector(cycle)`` (tests, fault injection) returns frames that a foreign node sends on
     the bus right after SYNC ``cycle``, from a bus of its own.
     """
-    profile = load_profile(cfg.profile)
-    if cfg.rate_hz is not None:
-        profile = profile.replace(rate_hz=cfg.rate_hz)
-    protocol = Protocol.load()
-    check_budget(profile, protocol=protocol)
-    period = profile.period_s
-    params: PlatformParams = load_params(cfg.params_path)
-    plant = Plant(params, substeps=cfg.substeps)
-    workspace = build_trajectory(cfg)
-    table = JointTrajectory(workspace, plant.kinematics).tabulate(
-        period,
-        workspace.start_s + cfg.duration_s,
-        stroke_m=(params.stroke_min_m, params.stroke_max_m),
+    setup = prepare(cfg)
+    profile, protocol, params, workspace, table = (
+        setup.profile,
+        setup.protocol,
+        setup.params,
+        setup.workspace,
+        setup.table,
     )
-    n = len(table)
-    desired = [table.desired(k) for k in range(n)]
-    start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
-    plant.set_state(np.asarray(start, dtype=float))
-    driven = DrivenPlant(plant)
-    units: list[LegUnit] = make_leg_units(cfg.controller, cfg.controller_config, period_s=period)
+    n = setup.cycles
+    driven = make_driven_plant(setup, cfg)
+    plant = driven.plant
 
     pose = np.zeros((n, 6))
     applied = np.zeros((n, 6))
@@ -214,25 +300,8 @@ def run_lockstep(
         )
     buses: list[can.BusABC] = []
     try:
-        controller = ControllerNode(
-            dict(enumerate(units, start=1)),
-            desired,
-            bus=None,  # type: ignore[arg-type]
-            protocol=protocol,
-            fd=profile.fd,
-            period_s=period,
-            force_limit_n=params.drive.force_limit_n,
-            on_command=on_command,
-        )
-        emulator = EmulatorNode(
-            driven,
-            None,
-            protocol,
-            fd=profile.fd,
-            period_s=period,
-            on_truth=on_truth,
-            heartbeat_due=lambda leg, cycle: heartbeat_due(profile, leg, cycle),  # type: ignore[arg-type]
-        )
+        controller = make_controller(setup, cfg, on_command=on_command)
+        emulator = make_emulator(setup, driven, on_truth=on_truth)
         # the units' exchange frames reach the co-hosted neighbours through the bus: loopback on
         controller.bus = cfg.bus.open(
             fd=profile.fd, can_filters=controller.can_filters(), receive_own_messages=True
@@ -260,6 +329,10 @@ def run_lockstep(
                         handle(msg)
                         busy = True
 
+        controller.start_network()
+        drain()
+        if not controller.network_ready():
+            raise HilError(f"start-up: no answer to NMT start from {controller.missing_nodes()}")
         for k in range(n):
             controller.send_sync(k)
             if foreign is not None and injector is not None:

@@ -21,11 +21,13 @@ import can
 import numpy as np
 
 from hil.errors import EncodeError
-from hil.protocol.codec import COMMAND, SYNC, SYNC_FD, UNIT, Decoded, Protocol
+from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
 from plant_emulator.drive import DrivenPlant
 
 STATUS_OPERATION_ENABLED = 0x27
 """CiA 402 statusword low byte of 'operation enabled' (drive state machine comes with #7)."""
+NMT_START = 0x01
+"""CANopen NMT command 'start remote node'."""
 NMT_OPERATIONAL = 0x05
 """CANopen heartbeat state 'operational'."""
 MODE_CST = 10
@@ -61,6 +63,8 @@ class EmulatorNode:
         self.cycle = -1
         self.sim_time_s = 0.0
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
+        self._nmt_id = protocol.message(NMT).frame_id
+        self.started = False
         cmd_pattern = UNIT if fd else COMMAND
         self._cmd_ids = {
             protocol.message(cmd_pattern.format(leg=leg)).frame_id: leg for leg in legs
@@ -75,12 +79,15 @@ class EmulatorNode:
 
     def can_filters(self) -> list[dict[str, int]]:
         """Kernel receive filters: the SYNC and the legs' command frames only."""
-        ids = [self._sync_id, *self._cmd_ids]
+        ids = [self._nmt_id, self._sync_id, *self._cmd_ids]
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
     def handle(self, msg: can.Message) -> None:
         """React to one received frame (never raises for a bad frame: it is counted)."""
         frame_id = msg.arbitration_id
+        if frame_id == self._nmt_id:
+            self._on_nmt(msg)
+            return
         if frame_id != self._sync_id and frame_id not in self._cmd_ids:
             self.unexpected += 1  # not ours: a filter would have dropped it
             return
@@ -93,6 +100,23 @@ class EmulatorNode:
             self._on_sync(int(result.values["cycle_counter"]))
         else:
             self._pending[self._cmd_ids[frame_id]] = float(result.values["force_n"])
+
+    def _on_nmt(self, msg: can.Message) -> None:
+        """NMT start: answer the first one with one 'operational' heartbeat per drive."""
+        result = self.decoder.decode(msg)
+        if not isinstance(result, Decoded):
+            self.rejected.append(str(result))
+            return
+        if self.started or result.values["command"] != NMT_START:
+            return
+        if result.values["node_id"] not in (0, *self.legs):
+            return
+        self.started = True
+        for leg in self.legs:
+            hb = self.protocol.encode_heartbeat(leg, state=NMT_OPERATIONAL)
+            hb.timestamp = 0.0
+            self.bus.send(hb)
+            self.frames_sent += 1
 
     def _on_sync(self, cycle: int) -> None:
         for i, leg in enumerate(self.legs):

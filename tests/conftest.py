@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from plant_emulator.params import PlatformParams, load_params
+
+# tests/socketcan needs a kernel with real vcan: tools/vcan/run-tier.sh runs it (natively, or in
+# a QEMU microVM) with STEWART_SOCKETCAN_TIER=1. A plain `pytest` leaves it out.
+collect_ignore = [] if os.environ.get("STEWART_SOCKETCAN_TIER") == "1" else ["socketcan"]
 
 
 @pytest.fixture(scope="session")

@@ -39,24 +39,27 @@ def test_lockstep_classical_profile_is_deterministic_and_uses_its_frames() -> No
     assert a.frames == b.frames
     proto = Protocol.load()
     names = {proto.by_id(fid).name for fid in a.frames}  # type: ignore[union-attr]
-    assert names == {"SYNC"} | {
-        f"{m}_{i}" for m in ("FEEDBACK", "EXCHANGE", "COMMAND", "HEARTBEAT") for i in range(1, 7)
-    }
+    legs = range(1, 7)
+    per_leg = ("FEEDBACK", "EXCHANGE", "COMMAND", "HEARTBEAT", "UNIT_HEARTBEAT")
+    assert names == {"NMT", "SYNC"} | {f"{m}_{i}" for m in per_leg for i in legs}
     n = a.stats["cycles"]
-    cyclic = {f: p for f, p in a.frames.items() if not proto.by_id(f).name.startswith("HEART")}  # type: ignore[union-attr]
-    assert all(len(p) == n for p in cyclic.values())
-    # heartbeats at 10 Hz per drive: every 25th cycle at 250 Hz
-    beats = [len(p) for f, p in a.frames.items() if f not in cyclic]
-    assert all(n // 25 <= b <= n // 25 + 1 for b in beats) and len(beats) == 6
-    assert a.stats["frames_on_bus"] == 19 * n + sum(beats)
+    by_name = {proto.by_id(f).name: p for f, p in a.frames.items()}  # type: ignore[union-attr]
+    cyclic = {k: p for k, p in by_name.items() if k == "SYNC" or k.split("_")[0] in per_leg[:3]}
+    assert len(cyclic) == 19 and all(len(p) == n for p in cyclic.values())
+    # start-up: one NMT start, each node answers once; then drive heartbeats at 10 Hz per
+    # drive, every 25th cycle at 250 Hz
+    assert len(by_name["NMT"]) == 1
+    assert all(len(by_name[f"UNIT_HEARTBEAT_{i}"]) == 1 for i in legs)
+    beats = [len(by_name[f"HEARTBEAT_{i}"]) - 1 for i in legs]
+    assert all(n // 25 <= b <= n // 25 + 1 for b in beats)
+    assert a.stats["frames_on_bus"] == 19 * n + sum(beats) + 13
 
 
 def test_every_cycle_carries_the_fd_schedule(fd_run: RunResult) -> None:
     proto = Protocol.load()
     names = {proto.by_id(fid).name for fid in fd_run.frames}  # type: ignore[union-attr]
-    assert names == {"SYNC_FD"} | {
-        f"{m}_{i}" for m in ("FEEDBACK_FD", "UNIT", "HEARTBEAT") for i in range(1, 7)
-    }
+    per_leg = ("FEEDBACK_FD", "UNIT", "HEARTBEAT", "UNIT_HEARTBEAT")
+    assert names == {"NMT", "SYNC_FD"} | {f"{m}_{i}" for m in per_leg for i in range(1, 7)}
     assert fd_run.stats["emulator_missing_commands"] == {}
     for port in fd_run.stats["ports"].values():
         assert port == {

@@ -54,7 +54,11 @@ def test_demo_log_holds_every_frame_raw_and_decoded(demo_dir: Path) -> None:
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     beats = sum(v for k, v in counts.items() if k.startswith("/can/virtual/HEARTBEAT_"))
     assert beats >= 6  # 10 Hz per drive over 1.2 s
-    assert counts["/can/virtual/frames"] == stats["frames_on_bus"] == 13 * stats["cycles"] + beats
+    # start-up: one NMT start answered by six drive and six leg-unit heartbeats
+    assert counts["/can/virtual/NMT"] == 1
+    assert sum(v for k, v in counts.items() if k.startswith("/can/virtual/UNIT_HEARTBEAT_")) == 6
+    total = 13 * stats["cycles"] + beats + 1 + 6
+    assert counts["/can/virtual/frames"] == stats["frames_on_bus"] == total
     decoded = sum(
         v for k, v in counts.items() if k.startswith("/can/virtual/") and k != "/can/virtual/frames"
     )

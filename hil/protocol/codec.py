@@ -58,6 +58,8 @@ COMMAND = "COMMAND_{leg}"
 EXCHANGE = "EXCHANGE_{leg}"
 UNIT = "UNIT_{leg}"
 HEARTBEAT = "HEARTBEAT_{leg}"
+NMT = "NMT"
+UNIT_HEARTBEAT = "UNIT_HEARTBEAT_{leg}"
 
 # Argument order of each typed encoder, by signal name: the DBC may order its signals freely.
 _SYNC_ARGS = (COUNTER_SIGNAL, "cycle_counter")

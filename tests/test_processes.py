@@ -1,0 +1,93 @@
+"""The participants as separate loops (threads here, on one virtual channel; the same code runs
+as processes over SocketCAN in tests/socketcan): identical payloads per identifier."""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+import can
+import pytest
+
+from hil.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
+from hil.protocol.codec import Protocol
+
+DURATION_S = 0.25
+NMT_ID = Protocol.load().message("NMT").frame_id
+
+
+def _frames_of(bus: can.BusABC) -> dict[int, list[bytes]]:
+    frames: dict[int, list[bytes]] = {}
+    while (msg := bus.recv(timeout=0)) is not None:
+        frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
+    return frames
+
+
+def _from_first_sync(frames: dict[int, list[bytes]]) -> dict[int, list[bytes]]:
+    """The NMT start is repeated until every process answered: its count depends on start-up
+    timing and is left out; every other identifier must match exactly."""
+    return {fid: p for fid, p in frames.items() if fid != NMT_ID}
+
+
+def _threaded(
+    profile: str, splits: list[tuple[tuple[int, ...], bool]]
+) -> tuple[dict[int, list[bytes]], list[ProcessStats]]:
+    channel = f"mp-{uuid.uuid4().hex}"
+    cfg = LoopConfig(duration_s=DURATION_S, profile=profile, bus=BusConfig("virtual", channel))
+    results: list[Any] = []
+    errors: list[BaseException] = []
+
+    def run(fn: Callable[[], ProcessStats]) -> None:
+        try:
+            results.append(fn())
+        except BaseException as exc:
+            errors.append(exc)
+
+    with can.Bus(interface="virtual", channel=channel) as tap:
+        threads = [threading.Thread(target=run, args=(lambda: serve_emulator(cfg, timeout_s=20),))]
+        for legs, master in splits:
+            if not master:
+                threads.append(
+                    threading.Thread(
+                        target=run,
+                        args=(
+                            lambda legs=legs: run_controller(
+                                cfg, legs=legs, sync_master=False, timeout_s=20
+                            ),
+                        ),
+                    )
+                )
+        for t in threads:
+            t.start()
+        master_legs = next(legs for legs, master in splits if master)
+        run(lambda: run_controller(cfg, legs=master_legs, sync_master=True, timeout_s=20))
+        for t in threads:
+            t.join(60)
+        assert not errors, errors
+        return _frames_of(tap), results
+
+
+@pytest.mark.parametrize("profile", ["fd-1M-8M", "classical-1M"])
+def test_separate_loops_give_the_in_process_payloads(profile: str) -> None:
+    reference = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile)).frames
+    frames, stats = _threaded(profile, [((1, 2, 3, 4, 5, 6), True)])
+    assert _from_first_sync(frames) == _from_first_sync(reference)
+    assert all(s.deadline_cycles == 0 for s in stats)
+
+
+@pytest.mark.parametrize("profile", ["fd-1M-8M", "classical-1M"])
+def test_controller_split_over_two_loops_gives_the_same_payloads(profile: str) -> None:
+    reference = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile)).frames
+    frames, stats = _threaded(profile, [((1, 2, 3), True), ((4, 5, 6), False)])
+    assert _from_first_sync(frames) == _from_first_sync(reference)
+    emu = next(s for s in stats if s.role == "emulator")
+    assert emu.extra["missing_commands"] == {}
+
+
+def test_a_participant_alone_stops_with_a_clear_error() -> None:
+    cfg = LoopConfig(duration_s=0.01, bus=BusConfig("virtual", f"alone-{uuid.uuid4().hex}"))
+    with pytest.raises(LockstepTimeoutError, match=r"no frame for 0\.2 s"):
+        serve_emulator(cfg, timeout_s=0.2)
