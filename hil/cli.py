@@ -205,10 +205,105 @@ def _run_demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _legs(text: str) -> tuple[int, ...]:
+    """'1-3', '4,5,6' or '2' -> leg numbers."""
+    legs: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, sep, hi = part.partition("-")
+            legs.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a leg list like 1-3 or 4,5,6") from None
+    if not legs or any(not 1 <= leg <= 6 for leg in legs) or len(set(legs)) != len(legs):
+        raise argparse.ArgumentTypeError(f"{text!r}: legs must be distinct numbers in 1..6")
+    return tuple(sorted(legs))
+
+
+def _add_process_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--timeout-s",
+        type=_positive_float,
+        default=10.0,
+        help="stop with an error after this long without a frame (default 10)",
+    )
+    parser.add_argument("--stats-out", metavar="FILE", help="write the run statistics as JSON")
+
+
+def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "run",
+        help="the controller as its own process (some or all leg units, SYNC master)",
+        description=(
+            "Run leg units on the configured bus. The SYNC master (default) starts the nodes "
+            "(NMT start, waits for every heartbeat) and then drives the cycles: in lock-step it "
+            "sends SYNC k+1 once every leg's command of cycle k is on the bus; with --realtime "
+            "it sends SYNC on a fixed-rate monotonic clock and prints the cycle statistics."
+        ),
+    )
+    _add_loop_arguments(parser)
+    parser.add_argument("--legs", type=_legs, default=(1, 2, 3, 4, 5, 6), help="e.g. 1-3")
+    parser.add_argument(
+        "--no-sync-master",
+        dest="sync_master",
+        action="store_false",
+        help="another controller process sends the SYNC (split controller)",
+    )
+    parser.add_argument("--realtime", action="store_true", help="fixed-rate wall-clock loop")
+    _add_process_arguments(parser)
+
+
+def _print_stats(stats: object, path: str | None) -> None:
+    import json
+
+    from hil.processes import write_stats
+
+    print(json.dumps(vars(stats), indent=2, default=str))
+    if path:
+        write_stats(path, [stats])  # type: ignore[list-item]
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    from hil.processes import run_controller
+
+    stats = run_controller(
+        _loop_config(args),  # type: ignore[arg-type]
+        legs=args.legs,
+        sync_master=args.sync_master,
+        timeout_s=args.timeout_s,
+        realtime=args.realtime,
+    )
+    _print_stats(stats, args.stats_out)
+    return EXIT_OK
+
+
+def _add_emulate(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "emulate",
+        help="the plant emulator (six drives) as its own process",
+        description=(
+            "Emulate the six drives on the configured bus: answer the NMT start, then every "
+            "SYNC with feedback, advancing the plant one control period per SYNC. Same as "
+            "the plant-emulator command."
+        ),
+    )
+    _add_loop_arguments(parser)
+    _add_process_arguments(parser)
+
+
+def _run_emulate(args: argparse.Namespace) -> int:
+    from hil.processes import serve_emulator
+
+    stats = serve_emulator(_loop_config(args), timeout_s=args.timeout_s)  # type: ignore[arg-type]
+    _print_stats(stats, args.stats_out)
+    return EXIT_OK
+
+
 _Adder = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "busload": (_add_busload, _run_busload),
     "demo": (_add_demo, _run_demo),
+    "run": (_add_run, _run_run),
+    "emulate": (_add_emulate, _run_emulate),
 }
 
 

@@ -62,6 +62,7 @@ def neighbours(leg: int, leg_count: int = 6) -> tuple[int, int]:
 @dataclass
 class PortStats:
     feedback_missing: int = 0
+    cycles_missed: int = 0  # a new SYNC came before this unit sent its command
     neighbour_stale: int = 0
     force_saturated: int = 0
     exchange_saturated: int = 0
@@ -274,6 +275,11 @@ class ControllerNode:
             self._note_command(leg, int(result.counter))
 
     def _on_sync(self, cycle: int) -> None:
+        previous = self.cycle
+        if previous >= 0:
+            for port in self.ports.values():
+                if port.done_cycle != previous:
+                    port.stats.cycles_missed += 1  # no command for it: the drive holds the last
         self.cycle = cycle
 
     def _cycle_of(self, counter: int) -> int:

@@ -41,6 +41,23 @@ GAIN_KEYS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
 _channel_ids = itertools.count()
 
 
+CAN_MTU = 16
+CANFD_MTU = 72
+
+
+def check_socketcan_mtu(channel: str, *, fd: bool) -> None:
+    """Refuse an FD profile on a classical-only SocketCAN interface, at start, clearly."""
+    try:
+        mtu = int(Path(f"/sys/class/net/{channel}/mtu").read_text())
+    except (OSError, ValueError):
+        return  # not readable here: python-can reports a missing interface itself
+    if fd and mtu != CANFD_MTU:
+        raise HilError(
+            f"bus: channel {channel!r} has MTU {mtu} (classical CAN only); this profile sends "
+            f"CAN FD frames and needs MTU {CANFD_MTU} (ip link set {channel} mtu {CANFD_MTU})"
+        )
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one)."""
@@ -59,6 +76,8 @@ class BusConfig:
         if channel is None:
             channel = f"stewart-hil-{os.getpid()}-{next(_channel_ids)}"
             object.__setattr__(self, "channel", channel)
+        if self.interface == "socketcan":
+            check_socketcan_mtu(channel, fd=fd)
         kwargs: dict[str, Any] = {"fd": fd, "receive_own_messages": receive_own_messages}
         if self.interface == "virtual":
             kwargs["preserve_timestamps"] = True  # simulated time stamps: deterministic logs

@@ -1,5 +1,13 @@
 """Participants as separate processes (or threads): the emulator, and controller processes.
 
+Two modes. **Lock-step** (below). **Realtime** (:func:`run_controller` with ``realtime=True``):
+the SYNC master runs a fixed-rate loop on ``time.monotonic()`` with absolute deadlines
+``t0 + k T`` (no drift), sending the SYNC at the start of each period; a cycle that overruns
+its period is counted and the loop *skips* to the current period (never bursts to catch up);
+a unit whose feedback or neighbour frames did not arrive in time sends nothing for that cycle
+(the drive holds its last command), counted per leg. The emulator needs no mode: the SYNC is
+its clock, and it advances the plant by exactly one period per SYNC in both modes.
+
 Lock-step across processes: the SYNC master sends SYNC k, waits until it has seen the force
 command of every leg for cycle k on the bus (its own come back by loopback), then sends SYNC
 k+1. A CAN bus delivers frames in one order to everybody, so every drive has its command of
@@ -11,9 +19,13 @@ error instead of hanging.
 
 from __future__ import annotations
 
+import itertools
+import json
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import can
@@ -21,6 +33,7 @@ import can
 from hil.controller_node import ControllerNode
 from hil.errors import HilError
 from hil.lockstep import LoopConfig, make_controller, make_driven_plant, make_emulator, prepare
+from hil.transmit import GuardedBus
 
 
 class LockstepTimeoutError(HilError, TimeoutError):
@@ -48,10 +61,13 @@ def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
     """The six drives: answer every SYNC until the run's last cycle has been answered."""
     setup = prepare(cfg)
     driven = make_driven_plant(setup, cfg)
+    warm_up = make_driven_plant(setup, cfg)  # load the compiled kernel before the first SYNC
+    warm_up.advance(setup.period_s)
     node = make_emulator(setup, driven)
     stats = ProcessStats("emulator")
-    with cfg.bus.open(fd=setup.profile.fd, can_filters=node.can_filters()) as bus:
-        node.bus = bus
+    with cfg.bus.open(fd=setup.profile.fd, can_filters=node.can_filters()) as raw:
+        bus = GuardedBus(raw, "retry")
+        node.bus = bus  # type: ignore[assignment]
         while node.cycle < setup.cycles - 1:
             node.handle(_recv(bus, timeout_s, "emulator waiting for SYNC or commands"))
             stats.frames_handled += 1
@@ -62,6 +78,7 @@ def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
         "rejections": {r.value: c for r, c in node.decoder.rejections.items()},
         "encode_errors": len(node.encode_errors),
         "final_pose": driven.plant.pose.tolist(),
+        "transmit": bus.stats(),
     }
     return stats
 
@@ -92,6 +109,7 @@ def run_controller(
     legs: Sequence[int] = (1, 2, 3, 4, 5, 6),
     sync_master: bool = True,
     timeout_s: float = 10.0,
+    realtime: bool = False,
 ) -> ProcessStats:
     """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC."""
     setup = prepare(cfg)
@@ -100,10 +118,14 @@ def run_controller(
     n = setup.cycles
     with cfg.bus.open(
         fd=setup.profile.fd, can_filters=node.can_filters(), receive_own_messages=True
-    ) as bus:
-        node.bus = bus
-        if sync_master:
-            _start_network(node, bus, timeout_s)
+    ) as raw:
+        bus = GuardedBus(raw, "drop" if realtime else "retry")
+        node.bus = bus  # type: ignore[assignment]
+        if sync_master and realtime:
+            _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
+            stats.extra["realtime"] = _realtime_master(node, bus, n, setup.period_s)  # type: ignore[arg-type]
+        elif sync_master:
+            _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
             for k in range(n):
                 node.send_sync(k)
                 deadline = time.monotonic() + timeout_s
@@ -118,12 +140,123 @@ def run_controller(
                     stats.frames_handled += 1
         else:
             last = n - 1
+            give_up = math.inf  # realtime: the last cycle may be missed; stop 2 periods after it
             while not all(p.done_cycle == last for p in node.ports.values()):
-                node.handle(_recv(bus, timeout_s, f"controller legs {list(legs)} waiting"))
+                if node.cycle == last and realtime:
+                    give_up = min(give_up, time.monotonic() + 2 * setup.period_s)
+                    if time.monotonic() > give_up:
+                        break
+                    msg = bus.recv(timeout=setup.period_s)
+                    if msg is None:
+                        continue
+                else:
+                    msg = _recv(bus, timeout_s, f"controller legs {list(legs)} waiting")
+                node.handle(msg)
                 stats.frames_handled += 1
     stats.cycles = node.cycle + 1
-    stats.extra = {
-        "rejections": dict(node.rejections),
-        "ports": {leg: vars(p.stats) for leg, p in node.ports.items()},
-    }
+    stats.extra.update(
+        {
+            "rejections": dict(node.rejections),
+            "ports": {leg: vars(p.stats) for leg, p in node.ports.items()},
+            "transmit": bus.stats(),
+        }
+    )
     return stats
+
+
+def _percentiles_us(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    ordered = sorted(values)
+
+    def pick(q: float) -> float:
+        return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))] * 1e6
+
+    return {"p50": pick(0.5), "p99": pick(0.99), "max": ordered[-1] * 1e6}
+
+
+def _realtime_master(
+    node: ControllerNode, bus: can.BusABC, n: int, period_s: float
+) -> dict[str, Any]:
+    """Fixed-rate loop with absolute deadlines; returns the per-cycle statistics."""
+    lateness: list[float] = []  # SYNC send time minus its deadline
+    sync_at: list[tuple[int, float]] = []  # (cycle, SYNC send time)
+    compute: list[float] = []  # time spent handling frames in a cycle
+    overruns = 0
+    skipped = 0
+    incomplete = 0
+    t0 = time.monotonic() + period_s
+    k = 0
+    while k < n:
+        deadline = t0 + k * period_s
+        now = time.monotonic()
+        if now < deadline - 0.002:
+            time.sleep(deadline - now - 0.001)
+        while (now := time.monotonic()) < deadline:
+            pass  # spin the last millisecond: sleep's wake-up jitter is larger than that
+        late_by = now - deadline
+        if late_by >= period_s:  # overrun: skip the periods already gone, never burst
+            missed = min(int(late_by // period_s), n - 1 - k)  # the last SYNC is always sent
+            overruns += 1
+            skipped += missed
+            k += missed
+            deadline = t0 + k * period_s
+            late_by = now - deadline
+        lateness.append(late_by)
+        sync_at.append((k, now))
+        node.send_sync(k)
+        busy = 0.0
+        next_deadline = deadline + period_s
+        while not node.cycle_complete(k):
+            left = next_deadline - time.monotonic()
+            if left <= 0:
+                break
+            msg = bus.recv(timeout=left)
+            if msg is None:
+                break
+            t = time.perf_counter()
+            node.handle(msg)
+            busy += time.perf_counter() - t
+        if not node.cycle_complete(k):
+            incomplete += 1
+        compute.append(busy)
+        k += 1
+    # drift: the slope of SYNC time over cycle number, against the period (least squares)
+    slope = period_s
+    if len(sync_at) >= 2:
+        ks = [c for c, _ in sync_at]
+        ts = [t for _, t in sync_at]
+        k_mean = sum(ks) / len(ks)
+        t_mean = sum(ts) / len(ts)
+        den = sum((c - k_mean) ** 2 for c in ks)
+        slope = sum((c - k_mean) * (t - t_mean) for c, t in sync_at) / den if den else period_s
+    intervals = [
+        (t1 - t0_) / (k1 - k0) - period_s
+        for (k0, t0_), (k1, t1) in itertools.pairwise(sync_at)
+    ]
+    per_leg = {
+        leg: {
+            "feedback_missing": p.stats.feedback_missing,
+            "cycles_missed": p.stats.cycles_missed,
+            "neighbour_stale": p.stats.neighbour_stale,
+        }
+        for leg, p in node.ports.items()
+    }
+    return {
+        "period_us": period_s * 1e6,
+        "cycles_run": len(lateness),
+        "sync_lateness_us": _percentiles_us(lateness),
+        "compute_us": _percentiles_us(compute),
+        "overruns": overruns,
+        "cycles_skipped": skipped,
+        "deadline_misses": incomplete,
+        "period_error_ppm": (slope / period_s - 1.0) * 1e6,
+        "interval_jitter_us": _percentiles_us([abs(x) for x in intervals]),
+        "last_sync_late_us": lateness[-1] * 1e6 if lateness else math.nan,
+        "legs": per_leg,
+        "policy": "skip (an overrun skips the periods already past; no catch-up burst)",
+    }
+
+
+def write_stats(path: str | Path, stats: Sequence[ProcessStats]) -> None:
+    Path(path).write_text(json.dumps([vars(s) for s in stats], indent=2, default=str) + "\n")

@@ -64,6 +64,7 @@ def test_every_cycle_carries_the_fd_schedule(fd_run: RunResult) -> None:
     for port in fd_run.stats["ports"].values():
         assert port == {
             "feedback_missing": 0,
+            "cycles_missed": 0,
             "neighbour_stale": 0,
             "force_saturated": 0,
             "exchange_saturated": 0,

@@ -14,6 +14,7 @@ import pytest
 from hil.lockstep import BusConfig, LoopConfig, run_lockstep
 from hil.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
+from hil.trajectory import HoldTrajectory, paper_trajectory
 
 DURATION_S = 0.25
 NMT_ID = Protocol.load().message("NMT").frame_id
@@ -91,3 +92,41 @@ def test_a_participant_alone_stops_with_a_clear_error() -> None:
     cfg = LoopConfig(duration_s=0.01, bus=BusConfig("virtual", f"alone-{uuid.uuid4().hex}"))
     with pytest.raises(LockstepTimeoutError, match=r"no frame for 0\.2 s"):
         serve_emulator(cfg, timeout_s=0.2)
+
+
+def test_realtime_master_statistics_are_consistent() -> None:
+    """A short fixed-rate run (threads, virtual bus): whatever the machine's load, every cycle
+    is either run or skipped by the overrun policy, and lateness stays under a period."""
+    channel = f"rt-{uuid.uuid4().hex}"
+    rate = 100.0
+    cycles = 30
+    # gentle PID gains holding the start pose: stable with a 10 ms zero-order hold
+    cfg = LoopConfig(
+        duration_s=(cycles - 1) / rate,
+        rate_hz=rate,
+        bus=BusConfig("virtual", channel),
+        controller="pid",
+        controller_config={"Kp": 2e4, "Ki": 1e3, "Kd": 2e3},
+        trajectory=HoldTrajectory(paper_trajectory().sample(0.0)[0]),
+    )
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(cfg, timeout_s=20)
+        except BaseException as exc:  # reported by the test
+            errors.append(exc)
+
+    t = threading.Thread(target=emulate)
+    t.start()
+    stats = run_controller(cfg, realtime=True, timeout_s=20)
+    t.join(30)
+    assert not errors, errors
+    rt = stats.extra["realtime"]
+    assert rt["cycles_run"] + rt["cycles_skipped"] == cycles
+    assert rt["policy"].startswith("skip")
+    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"] < 1e6 / rate
+    # absolute deadlines: lateness below a period bounds the drift over the run
+    assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
+    assert set(rt["legs"]) == {1, 2, 3, 4, 5, 6}
+    assert stats.extra["transmit"]["policy"] == "drop"

@@ -23,6 +23,10 @@ export XDG_CACHE_HOME="$OUT/cache/home/.cache"
 export NUMBA_CACHE_DIR="$OUT/cache/numba"
 export MPLCONFIGDIR="$OUT/cache/home/.matplotlib"
 export PYTHONDONTWRITEBYTECODE=1
+# The plant's kernel runs as plain Python here: compiling it with numba under emulation takes
+# over a minute per cold cache (CI starts cold); the results are bit-identical either way
+# (checked on the host), so frames compared with the host's stay the same.
+export NUMBA_DISABLE_JIT=1
 export STEWART_SOCKETCAN_TIER=1
 export STEWART_SOCKETCAN_IN_VM=1
 mkdir -p "$HOME" "$XDG_CACHE_HOME" "$NUMBA_CACHE_DIR" "$MPLCONFIGDIR"

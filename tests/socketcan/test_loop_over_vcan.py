@@ -1,0 +1,259 @@
+"""The loop over real SocketCAN: separate processes, kernel filters, FD, a full transmit queue.
+
+Each participant is its own process with its own socket. The lock-step runs must give, for
+every identifier, the payloads of the in-process run on python-can's virtual bus (the NMT start
+is repeated until all processes answered, so its count is left out).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import can
+import pytest
+
+from hil.controller_node import ControllerNode
+from hil.errors import HilError
+from hil.lockstep import BusConfig, LoopConfig, make_controller, prepare, run_lockstep
+from hil.processes import ProcessStats, run_controller, serve_emulator
+from hil.protocol.codec import Protocol
+from hil.trajectory import HoldTrajectory, paper_trajectory
+from hil.transmit import GuardedBus, TransmitError
+
+DURATION_S = 0.1  # 100 lock-step cycles: the guest runs Python about 13x slower
+TIMEOUT_S = 300.0  # only a failure waits this long
+NMT_ID = Protocol.load().message("NMT").frame_id
+REALTIME_HZ = float(os.environ.get("STEWART_REALTIME_HZ", "20"))
+
+
+class Tap:
+    """A passive socket on the channel, read by a thread so the kernel queue never overflows."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="socketcan", channel=channel, fd=True)
+        self.frames: dict[int, list[bytes]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.2)
+            if msg is not None:
+                self.frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
+
+    def stop(self) -> dict[int, list[bytes]]:
+        self._stop.set()
+        self._thread.join(10)
+        while (msg := self.bus.recv(timeout=0.5)) is not None:
+            self.frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
+        self.bus.shutdown()
+        return {fid: p for fid, p in self.frames.items() if fid != NMT_ID}
+
+
+def _reference(profile: str = "fd-1M-8M") -> dict[int, list[bytes]]:
+    frames = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile)).frames
+    return {fid: p for fid, p in frames.items() if fid != NMT_ID}
+
+
+def _child(fn: Callable[..., ProcessStats], queue: Any, *args: Any, **kwargs: Any) -> None:
+    try:
+        queue.put(("ok", vars(fn(*args, **kwargs))))
+    except BaseException as exc:
+        queue.put(("error", repr(exc)))
+
+
+def _forked(
+    jobs: list[tuple[Callable[..., ProcessStats], dict[str, Any]]],
+    cfg: LoopConfig,
+    started: Callable[[], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run each job in its own forked process (fork: the children inherit the imports, which
+    cost minutes under emulation); returns their statistics."""
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_child, args=(fn, queue, cfg), kwargs=kw) for fn, kw in jobs]
+    for p in procs:
+        p.start()
+    if started is not None:
+        started()  # threads only after the forks
+    results = [queue.get(timeout=TIMEOUT_S) for _ in procs]
+    for p in procs:
+        p.join(TIMEOUT_S)
+    errors = [r for status, r in results if status == "error"]
+    assert not errors, errors
+    assert all(p.exitcode == 0 for p in procs)
+    return [r for _, r in results]
+
+
+@pytest.fixture
+def tap(vcan_channel: str) -> Iterator[Tap]:
+    t = Tap(vcan_channel)
+    yield t
+    if not t._stop.is_set():
+        t.stop()
+
+
+def test_cli_processes_in_lockstep_equal_the_in_process_run(vcan_channel: str, tap: Tap) -> None:
+    """`hil emulate` and `hil run` as two real processes over vcan (CAN FD profile)."""
+    common = [
+        "--interface",
+        "socketcan",
+        "--channel",
+        vcan_channel,
+        "--duration-s",
+        str(DURATION_S),
+        "--timeout-s",
+        str(TIMEOUT_S),
+    ]
+    env = dict(os.environ)
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "hil", "emulate", *common],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    controller = subprocess.Popen(
+        [sys.executable, "-m", "hil", "run", *common],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    tap.start()
+    out_c, _ = controller.communicate(timeout=2 * TIMEOUT_S)
+    out_e, _ = emulator.communicate(timeout=2 * TIMEOUT_S)
+    assert controller.returncode == 0, out_c
+    assert emulator.returncode == 0, out_e
+    frames = tap.stop()
+    assert frames == _reference()
+    assert '"deadline_cycles": 0' in out_c
+
+
+@pytest.mark.parametrize("profile", ["fd-1M-8M", "classical-1M"])
+def test_split_controller_in_lockstep_equals_the_in_process_run(
+    vcan_channel: str, tap: Tap, profile: str
+) -> None:
+    """Emulator, legs 1-3 (SYNC master) and legs 4-6 as three processes."""
+    cfg = LoopConfig(
+        duration_s=DURATION_S, profile=profile, bus=BusConfig("socketcan", vcan_channel)
+    )
+    jobs: list[tuple[Callable[..., ProcessStats], dict[str, Any]]] = [
+        (serve_emulator, {"timeout_s": TIMEOUT_S}),
+        (run_controller, {"legs": (4, 5, 6), "sync_master": False, "timeout_s": TIMEOUT_S}),
+        (run_controller, {"legs": (1, 2, 3), "sync_master": True, "timeout_s": TIMEOUT_S}),
+    ]
+    stats = _forked(jobs, cfg, started=tap.start)
+    frames = tap.stop()
+    assert frames == _reference(profile)
+    master = next(s for s in stats if "master" in s["role"])
+    assert master["deadline_cycles"] == 0
+    emulator = next(s for s in stats if s["role"] == "emulator")
+    assert emulator["extra"]["missing_commands"] == {}
+
+
+def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> None:
+    cycles = int(REALTIME_HZ * 2)
+    # gentle PID gains holding the start pose: stable with a 50 ms zero-order hold
+    cfg = LoopConfig(
+        duration_s=(cycles - 1) / REALTIME_HZ,
+        rate_hz=REALTIME_HZ,
+        bus=BusConfig("socketcan", vcan_channel),
+        controller="pid",
+        controller_config={"Kp": 2e4, "Ki": 1e3, "Kd": 2e3},
+        trajectory=HoldTrajectory(paper_trajectory().sample(0.0)[0]),
+    )
+    stats = _forked(
+        [
+            (serve_emulator, {"timeout_s": TIMEOUT_S}),
+            (run_controller, {"realtime": True, "timeout_s": TIMEOUT_S}),
+        ],
+        cfg,
+    )
+    rt = next(s for s in stats if "master" in s["role"])["extra"]["realtime"]
+    period_us = 1e6 / REALTIME_HZ
+    # every cycle either ran or was skipped by the documented overrun policy, and counted
+    assert rt["cycles_run"] + rt["cycles_skipped"] == cycles
+    assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
+    # absolute deadlines: the SYNCs are late by less than one period (else they would have
+    # been skipped) and the loop ends on its schedule, with no accumulated drift
+    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"] < period_us
+    assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
+    for leg in rt["legs"].values():
+        assert leg["cycles_missed"] >= 0 and leg["feedback_missing"] >= 0
+    print("realtime statistics:", rt)
+
+
+def test_kernel_filters_from_the_dbc_wake_a_node_only_for_its_frames(vcan_channel: str) -> None:
+    setup = prepare(LoopConfig(duration_s=0.01))
+    node: ControllerNode = make_controller(setup, LoopConfig(), legs=(2,), sync_master=False)
+    listened = {f["can_id"] for f in node.can_filters()}
+    proto = setup.protocol
+    expected = {
+        proto.message(n).frame_id for n in ("NMT", "SYNC_FD", "FEEDBACK_FD_2", "UNIT_1", "UNIT_3")
+    }
+    assert listened == expected
+    with (
+        can.Bus(
+            interface="socketcan", channel=vcan_channel, fd=True, can_filters=node.can_filters()
+        ) as rx,
+        can.Bus(interface="socketcan", channel=vcan_channel, fd=True) as tx,
+    ):
+        for lay in proto.messages:
+            data = bytes(lay.length)
+            tx.send(
+                can.Message(
+                    arbitration_id=lay.frame_id,
+                    data=data,
+                    is_fd=lay.is_fd,
+                    bitrate_switch=lay.is_fd,
+                    is_extended_id=False,
+                )
+            )
+        got = set()
+        while (msg := rx.recv(timeout=1.0)) is not None:
+            got.add(msg.arbitration_id)
+    assert got == expected
+
+
+def test_fd_profile_is_refused_on_a_classical_only_interface(vcan_classical_channel: str) -> None:
+    cfg = LoopConfig(duration_s=0.01, bus=BusConfig("socketcan", vcan_classical_channel))
+    with pytest.raises(HilError, match=r"MTU 16 .*needs MTU 72"):
+        serve_emulator(cfg, timeout_s=1.0)
+    # the classical profile runs there
+    with BusConfig("socketcan", vcan_classical_channel).open(fd=False) as bus:
+        bus.send(Protocol.load().encode_sync(0))
+
+
+def test_full_transmit_queue_is_counted_not_lost(vcan_txfull_channel: str) -> None:
+    """ENOBUFS (a shaped vcan whose queue holds a few frames): the realtime policy drops and
+    counts; what was accepted reaches the listeners; the lock-step policy stops clearly."""
+    proto = Protocol.load()
+    with (
+        can.Bus(interface="socketcan", channel=vcan_txfull_channel) as listener,
+        can.Bus(interface="socketcan", channel=vcan_txfull_channel) as raw,
+    ):
+        guarded = GuardedBus(raw, "drop")
+        attempts = 40
+        for k in range(attempts):
+            guarded.send(proto.encode_sync(k))  # never raises under "drop"
+        dropped = sum(guarded.dropped.values())
+        assert dropped > 0 and guarded.sent + dropped == attempts
+        received = 0
+        while listener.recv(timeout=0.5) is not None:
+            received += 1
+        assert received == guarded.sent  # no silent loss: sent + dropped = attempts
+        strict = GuardedBus(raw, "retry", retries=3, backoff_s=0.001)
+        with pytest.raises(TransmitError, match="still full after 3 retries"):
+            for k in range(attempts):
+                strict.send(proto.encode_sync(k))
+        assert strict.retried == 3
