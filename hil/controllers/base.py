@@ -20,6 +20,13 @@ before ``update`` abandons the pending cycle (nothing is integrated for it), ``u
 a pending ``prepare`` is refused. ``t_s`` must increase from one completed cycle to the next;
 integration uses the fixed ``period_s`` (deterministic), not differences of ``t_s``.
 
+Optional capability, for laws that are not decentralized (A-S control needs the whole
+platform's state for its regressor): a unit class with ``needs_all_feedback = True`` is also
+given every other leg's feedback of the cycle. Before ``prepare`` the node calls
+``unit.observe(leg, measurement, desired)`` once for each other leg (1-based, in leg order),
+with that leg's decoded FEEDBACK frame of the cycle (``None`` if it did not arrive) and its
+desired values; the unit keeps what it needs. Other units never receive ``observe``.
+
 Controllers are looked up by name in a registry (:func:`make_leg_units`). Built-ins are
 resolved lazily from :data:`_BUILTIN` (``"module:function"``) so importing this module has no
 side effects; a plug-in may call :func:`register_controller` instead.
@@ -93,6 +100,9 @@ class LegUnit(ABC):
 
     controller_name: str = ""
     """Registry name (an immutable class constant, not state)."""
+
+    needs_all_feedback: bool = False
+    """True: the node also passes every other leg's feedback via :meth:`observe` (a constant)."""
 
     def __init__(self, leg_index: int, leg_count: int, period_s: float) -> None:
         if not 0 <= leg_index < leg_count:
@@ -188,6 +198,43 @@ class LegUnit(ABC):
             )
         return force_n
 
+    def observe(self, leg: int, measurement: Measurement | None, desired: Desired) -> None:
+        """Another leg's feedback of this cycle (``None``: its frame is missing) and desired
+        values; only for units with ``needs_all_feedback`` (called before :meth:`prepare`)."""
+        if not self.needs_all_feedback:
+            raise ControllerStateError(
+                f"leg {self._leg_index + 1}: {self.controller_name} does not take other legs' "
+                "feedback (needs_all_feedback is False)"
+            )
+        if isinstance(leg, bool) or not isinstance(leg, int) or not 1 <= leg <= self._leg_count:
+            raise ControllerInputError(
+                f"leg {self._leg_index + 1}: observed leg {leg!r} outside 1 .. {self._leg_count}"
+            )
+        if leg == self._leg_index + 1:
+            raise ControllerInputError(
+                f"leg {leg}: its own measurement comes through prepare(), not observe()"
+            )
+        try:
+            qd_m, qd_dot_m_s, qd_ddot_m_s2 = desired
+            wanted = Desired(float(qd_m), float(qd_dot_m_s), float(qd_ddot_m_s2))
+            measured = (
+                None if measurement is None else Measurement(*(float(v) for v in measurement))
+            )
+        except (TypeError, ValueError) as exc:
+            raise ControllerInputError(
+                f"leg {self._leg_index + 1}: observed leg {leg}: measurement {measurement!r} / "
+                f"desired {desired!r} must be (q_m, q_dot_m_s) / (q_m, q_dot_m_s, q_ddot_m_s2)"
+            ) from exc
+        if not all(math.isfinite(v) for v in (*wanted, *(measured or ()))):
+            raise ControllerInputError(
+                f"leg {self._leg_index + 1}: observed leg {leg}: non-finite value in "
+                f"measurement {measurement!r} / desired {desired!r}"
+            )
+        self._observe(leg, measured, wanted)
+
+    def _observe(self, leg: int, measurement: Measurement | None, desired: Desired) -> None:
+        """Keep another leg's values (units with ``needs_all_feedback`` override this)."""
+
     def state(self) -> dict[str, float]:
         """Named internal values for logging (a fresh dict; mutating it changes nothing)."""
         return {"t_s": self._t_last_s, **self._state()}
@@ -244,6 +291,11 @@ def choice(default: str, *choices: str) -> Any:
     return dataclasses.field(default=default, metadata={"choices": (default, *choices)})
 
 
+def text(default: str) -> Any:
+    """Dataclass field holding free text (e.g. a file path); must be a string."""
+    return dataclasses.field(default=default, metadata={"text": True})
+
+
 ConfigT = TypeVar("ConfigT")
 
 
@@ -268,6 +320,13 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
         if name not in config:
             continue
         value = config[name]
+        if f.metadata.get("text"):
+            if not isinstance(value, str):
+                raise ControllerConfigError(
+                    f"{controller} config '{name}': value {value!r} must be a string"
+                )
+            values[name] = value
+            continue
         if "choices" in f.metadata:
             allowed = f.metadata["choices"]
             if value not in allowed:
@@ -305,7 +364,13 @@ UnitFactory = Callable[[Mapping[str, object], int, float], list[LegUnit]]
 _BUILTIN: dict[str, str] = {
     "fafs": "hil.controllers.fafs:make_units",
     "pid": "hil.controllers.pid:make_units",
+    "ccc": "hil.controllers.ccc:make_units",
+    "as": "hil.controllers.adaptive_sync:make_units",
 }
+MODEL_PARAMS_KEY = "params_path"
+"""Config key through which a model-based controller gets the parameter file of its model."""
+_MODEL_BASED: frozenset[str] = frozenset({"as"})
+"""Built-ins whose config takes :data:`MODEL_PARAMS_KEY` (loop commands pass ``--params``)."""
 _registered: dict[str, UnitFactory] = {}
 
 
@@ -319,6 +384,11 @@ def register_controller(name: str, factory: UnitFactory) -> None:
 def controller_names() -> tuple[str, ...]:
     """Names :func:`make_leg_units` accepts."""
     return tuple(sorted({*_BUILTIN, *_registered}))
+
+
+def is_model_based(name: str) -> bool:
+    """True if controller ``name`` takes its model's parameter file as ``params_path``."""
+    return name in _MODEL_BASED
 
 
 def _factory(name: str) -> UnitFactory:
@@ -339,7 +409,7 @@ def make_leg_units(
     leg_count: int = 6,
     period_s: float = DEFAULT_PERIOD_S,
 ) -> list[LegUnit]:
-    """One independent unit per leg of controller ``name`` ("fafs", "pid", ...).
+    """One independent unit per leg of controller ``name`` ("fafs", "as", "ccc", "pid", ...).
 
     ``config`` holds the controller's settings (see its config dataclass; missing keys take the
     paper's defaults). Each unit gets its own copy of everything; no two share a mutable object.
