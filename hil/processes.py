@@ -50,7 +50,7 @@ class ProcessStats:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _recv(bus: can.BusABC, timeout_s: float, what: str) -> can.Message:
+def _recv(bus: can.BusABC | GuardedBus, timeout_s: float, what: str) -> can.Message:
     msg = bus.recv(timeout=timeout_s)
     if msg is None:
         raise LockstepTimeoutError(f"{what}: no frame for {timeout_s:g} s")

@@ -121,14 +121,16 @@ class Dynamics:
     def acceleration(self, pose: FloatArray, twist: FloatArray, forces: FloatArray) -> FloatArray:
         """``nu_dot`` solving ``M nu_dot = J^T f - h``."""
         t = self.terms(pose, twist)
-        return np.linalg.solve(t.mass, t.jacobian.T @ forces - t.bias)
+        out = np.linalg.solve(t.mass, t.jacobian.T @ forces - t.bias)
+        return np.asarray(out, dtype=np.float64)
 
     def inverse_dynamics(
         self, pose: FloatArray, twist: FloatArray, twist_dot: FloatArray
     ) -> FloatArray:
         """Leg forces ``f = J^-T (M nu_dot + h)`` that produce ``twist_dot``."""
         t = self.terms(pose, twist)
-        return np.linalg.solve(t.jacobian.T, t.mass @ twist_dot + t.bias)
+        out = np.linalg.solve(t.jacobian.T, t.mass @ twist_dot + t.bias)
+        return np.asarray(out, dtype=np.float64)
 
     # --- energy (for validation and the benchmark) --------------------------------------
     def kinetic_energy(self, pose: FloatArray, twist: FloatArray) -> float:

@@ -130,35 +130,35 @@ def acceleration(  # pragma: no cover - compiled
         px, py, pz = sdx - ld * nx, sdy - ld * ny, sdz - ld * nz
         perp2 = px * px + py * py + pz * pz
         one_m = 1.0 - d_u * inv_l
-        k = c0 * inv_l * inv_l + m_u * one_m * one_m
+        kl = c0 * inv_l * inv_l + m_u * one_m * one_m
         kp = -2.0 * c0 * inv_l * inv_l * inv_l + 2.0 * m_u * one_m * d_u * inv_l * inv_l
-        muk = m_u - k
+        muk = m_u - kl
         jrow[0], jrow[1], jrow[2] = nx, ny, nz
         jrow[3] = ry * nz - rz * ny
         jrow[4] = rz * nx - rx * nz
         jrow[5] = rx * ny - ry * nx
-        # mass: k A^T A + (m_u - k) J_i^T J_i
+        # mass: kl A^T A + (m_u - kl) J_i^T J_i
         r2 = rx * rx + ry * ry + rz * rz
-        mass[0, 0] += k
-        mass[1, 1] += k
-        mass[2, 2] += k
-        # -k [r]x in the upper-right block, +k [r]x in the lower-left
-        mass[0, 4] += -k * (-rz)
-        mass[0, 5] += -k * ry
-        mass[1, 3] += -k * rz
-        mass[1, 5] += -k * (-rx)
-        mass[2, 3] += -k * (-ry)
-        mass[2, 4] += -k * rx
-        mass[4, 0] += k * rz
-        mass[5, 0] += k * (-ry)
-        mass[3, 1] += k * (-rz)
-        mass[5, 1] += k * rx
-        mass[3, 2] += k * ry
-        mass[4, 2] += k * (-rx)
+        mass[0, 0] += kl
+        mass[1, 1] += kl
+        mass[2, 2] += kl
+        # -kl [r]x in the upper-right block, +kl [r]x in the lower-left
+        mass[0, 4] += -kl * (-rz)
+        mass[0, 5] += -kl * ry
+        mass[1, 3] += -kl * rz
+        mass[1, 5] += -kl * (-rx)
+        mass[2, 3] += -kl * (-ry)
+        mass[2, 4] += -kl * rx
+        mass[4, 0] += kl * rz
+        mass[5, 0] += kl * (-ry)
+        mass[3, 1] += kl * (-rz)
+        mass[5, 1] += kl * rx
+        mass[3, 2] += kl * ry
+        mass[4, 2] += kl * (-rx)
         rv = (rx, ry, rz)
         for i in range(3):
             for j in range(3):
-                mass[3 + i, 3 + j] += k * ((r2 if i == j else 0.0) - rv[i] * rv[j])
+                mass[3 + i, 3 + j] += kl * ((r2 if i == j else 0.0) - rv[i] * rv[j])
         for i in range(6):
             for j in range(6):
                 mass[i, j] += muk * jrow[i] * jrow[j]
@@ -172,9 +172,9 @@ def acceleration(  # pragma: no cover - compiled
         a1 = muk * cn + (muk * inv_l - 0.5 * kp) * perp2 - m_u * gn
         a2 = kp * ld
         a3 = m_l * d_l * inv_l + m_u * one_m
-        fx = k * cx + a1 * nx + a2 * px - a3 * gpx
-        fy = k * cy + a1 * ny + a2 * py - a3 * gpy
-        fz = k * cz + a1 * nz + a2 * pz - a3 * gpz
+        fx = kl * cx + a1 * nx + a2 * px - a3 * gpx
+        fy = kl * cy + a1 * ny + a2 * py - a3 * gpy
+        fz = kl * cz + a1 * nz + a2 * pz - a3 * gpz
         rhs[0] -= fx
         rhs[1] -= fy
         rhs[2] -= fz
