@@ -298,12 +298,87 @@ def _run_emulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _controller_key_value(text: str) -> tuple[str, str, object]:
+    """'pid.Kd=4500' -> ('pid', 'Kd', 4500.0)."""
+    name, dot, rest = text.partition(".")
+    if not dot or not name:
+        raise argparse.ArgumentTypeError(f"{text!r} is not CONTROLLER.KEY=VALUE")
+    key, value = _key_value(rest)
+    return name.strip(), key, value
+
+
+def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from hil.compare import CONTROLLERS
+
+    parser = subparsers.add_parser(
+        "compare",
+        help="every controller over the same loop in lock-step, against Table 2 (and beyond)",
+        description=(
+            "Run fafs, as, ccc and pid on the paper's trajectory in lock-step over the bus and "
+            "write results.json, table2.md, report.md, stats.json and Figs. 2-9 to --out; "
+            "with --beyond also DIR/beyond/ (payload, noise, frame loss, control rate)."
+        ),
+        conflict_handler="resolve",  # --controller and --set below take compare's meaning
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    parser.add_argument(
+        "--beyond", action="store_true", help="also the beyond-paper scenarios (DIR/beyond)"
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=None, metavar="N", help="worker processes (default: CPUs)"
+    )
+    parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    _add_loop_arguments(parser)
+    parser.add_argument(
+        "--controller",
+        dest="compare_controllers",
+        default=",".join(CONTROLLERS),
+        metavar="LIST",
+        help=f"comma-separated controllers (default: {','.join(CONTROLLERS)})",
+    )
+    parser.add_argument(
+        "--set",
+        dest="compare_config",
+        type=_controller_key_value,
+        action="append",
+        default=[],
+        metavar="CONTROLLER.KEY=VALUE",
+        help="a controller's setting, repeatable (e.g. --set pid.Kd=4500)",
+    )
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.compare import default_jobs, run_compare
+
+    args.controller, args.controller_config = "fafs", []  # per run below
+    controllers = [n.strip() for n in args.compare_controllers.split(",") if n.strip()]
+    configs: dict[str, dict[str, object]] = {}
+    for name, key, value in args.compare_config:
+        configs.setdefault(name, {})[key] = value
+    result = run_compare(
+        _loop_config(args),  # type: ignore[arg-type]
+        Path(args.out),
+        controllers=controllers,
+        configs=configs,
+        beyond=args.beyond,
+        plots=not args.no_plots,
+        jobs=args.jobs if args.jobs is not None else default_jobs(),
+        progress=lambda line: print(f"  ran {line}", flush=True),
+    )
+    print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
+    print(f"wrote {len(result.files)} files to {args.out}; wall time {result.wall_s:.1f} s")
+    return EXIT_OK
+
+
 _Adder = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "busload": (_add_busload, _run_busload),
     "demo": (_add_demo, _run_demo),
     "run": (_add_run, _run_run),
     "emulate": (_add_emulate, _run_emulate),
+    "compare": (_add_compare, _run_compare),
 }
 
 

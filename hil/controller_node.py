@@ -16,6 +16,14 @@ from the bus*: a :class:`LegPort` holds one unit, its own column of the desired 
 the neighbour values it received; no port can reach another's. Exchanges are matched to the
 cycle by their alive counter (``cycle mod 16``), so interleaving of senders never changes what
 a unit computes.
+
+A unit whose class has ``needs_all_feedback`` (A-S control: its regressor needs the whole
+platform's state, so it is not decentralized) also gets every other leg's FEEDBACK frame of the
+cycle: its port listens to all six, keeps the cycle's measurements and, once all are in (or at
+the deadline, with ``None`` for a missing one), calls ``unit.observe_command(leg, force_n)``
+for every leg (the force of the previous cycle's UNIT/COMMAND frame as the bus carried it;
+``None`` if not seen) and ``unit.observe(leg, measurement, desired)`` for each other leg, then
+``prepare`` as for any unit. Other units are unaffected.
 """
 
 from __future__ import annotations
@@ -82,6 +90,12 @@ class LegPort:
     prepared_cycle: int = -1
     done_cycle: int = -1
     stats: PortStats = field(default_factory=PortStats)
+    # units with needs_all_feedback: every leg's desired rows and this cycle's measurements
+    desired_all: tuple[tuple[Desired, ...], ...] | None = None
+    observed: dict[int, Measurement] = field(default_factory=dict)
+    observed_cycle: int = -1
+    others_missing: int = 0  # other legs' feedback frames missing at prepare time
+    commands: dict[int, tuple[int, float]] = field(default_factory=dict)  # leg -> (cycle, N)
 
     def store(self, leg: int, cycle: int, value: Exchange) -> None:
         per_cycle = self.received.setdefault(leg, {})
@@ -137,6 +151,7 @@ class ControllerNode:
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
         self.ports: dict[int, LegPort] = {}
         self._feedback: dict[int, LegPort] = {}
+        self._feedback_all: dict[int, tuple[int, list[LegPort]]] = {}  # fid -> (leg, ports)
         self._exchange: dict[int, tuple[int, list[LegPort]]] = {}  # frame id -> (leg, ports)
         self._commands_seen: dict[int, set[int]] = {}
         fb_pattern = FEEDBACK_FD if fd else FEEDBACK
@@ -147,11 +162,18 @@ class ControllerNode:
             prev_leg, next_leg = neighbours(leg, leg_count)
             port = LegPort(leg, unit, tuple(row[leg - 1] for row in desired), prev_leg, next_leg)
             self.ports[leg] = port
-            self._feedback[protocol.message(fb_pattern.format(leg=leg)).frame_id] = port
+            if unit.needs_all_feedback:
+                port.desired_all = tuple(tuple(row) for row in desired)
+                for other in range(1, leg_count + 1):
+                    fid = protocol.message(fb_pattern.format(leg=other)).frame_id
+                    self._feedback_all.setdefault(fid, (other, []))[1].append(port)
+            else:
+                self._feedback[protocol.message(fb_pattern.format(leg=leg)).frame_id] = port
             for nb in (prev_leg, next_leg):
                 fid = protocol.message(ex_pattern.format(leg=nb)).frame_id
                 self._exchange.setdefault(fid, (nb, []))[1].append(port)
         self.cycles_planned = len(desired)
+        self._command_watch = [p for p in self.ports.values() if p.desired_all is not None]
         # remote legs' command frames (another process hosts them): the master waits for them
         self._command_ids = {
             protocol.message((UNIT if fd else COMMAND).format(leg=leg)).frame_id: leg
@@ -174,20 +196,24 @@ class ControllerNode:
         )
         self.expected_nodes = frozenset(self._heartbeats.values())
         self._listened = frozenset(
-            {self._sync_id, *self._feedback, *self._exchange, *self._command_ids, self._nmt_id}
+            {self._sync_id, *self._feedback, *self._feedback_all, *self._exchange}
+            | {*self._command_ids, self._nmt_id}
             | (set(self._heartbeats) if sync_master else set())
         )
 
     # --- bus plumbing ------------------------------------------------------------------------
     def can_filters(self) -> list[dict[str, int]]:
-        """Kernel filters: SYNC, own feedback, neighbours' exchange, (master) all commands.
+        """Kernel filters: SYNC, own feedback (every leg's for a ``needs_all_feedback`` unit),
+        neighbours' exchange, (master) all commands.
 
         The node's bus must receive its own frames (``receive_own_messages=True``): a unit's
         exchange reaches a neighbour hosted in the same process through the bus, like any other.
         """
-        ids = {self._nmt_id, self._sync_id, *self._feedback, *self._exchange}
+        ids = {self._nmt_id, self._sync_id, *self._feedback, *self._feedback_all, *self._exchange}
         if self.sync_master:
             ids |= set(self._command_ids) | set(self._heartbeats)
+        if self._command_watch:
+            ids |= set(self._command_ids)  # every leg's command, for needs_all_feedback units
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
 
     def _send(self, msg: can.Message) -> None:
@@ -260,6 +286,11 @@ class ControllerNode:
         if port is not None:
             self._on_feedback(port, result)
             return
+        watched = self._feedback_all.get(fid)
+        if watched is not None:
+            for p in watched[1]:
+                self._on_any_feedback(p, watched[0], result)
+            return
         ex = self._exchange.get(fid)
         if ex is not None:
             nb, ports = ex
@@ -273,6 +304,10 @@ class ControllerNode:
         leg = self._command_ids.get(fid)
         if leg is not None and self.sync_master and result.counter is not None:
             self._note_command(leg, int(result.counter))
+        if leg is not None and self._command_watch and result.counter is not None:
+            commanded = (self._cycle_of(int(result.counter)), float(result.values["force_n"]))
+            for p in self._command_watch:
+                p.commands[leg] = commanded
 
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle
@@ -298,6 +333,45 @@ class ControllerNode:
             port.stats.feedback_missing += 1  # not for the current cycle: not used
             return
         measurement = Measurement(float(fb.values["position_m"]), float(fb.values["velocity_m_s"]))
+        self._prepare_and_send(port, measurement)
+
+    def _on_any_feedback(self, port: LegPort, leg: int, fb: Decoded) -> None:
+        """A ``needs_all_feedback`` port: keep leg ``leg``'s measurement of this cycle; prepare
+        once every leg's is in."""
+        k = self.cycle
+        if k < 0 or fb.counter != k % 16 or port.prepared_cycle == k or k >= len(port.desired):
+            if leg == port.leg:
+                port.stats.feedback_missing += 1  # not for the current cycle: not used
+            return
+        if port.observed_cycle != k:
+            port.observed = {}
+            port.observed_cycle = k
+        port.observed[leg] = Measurement(
+            float(fb.values["position_m"]), float(fb.values["velocity_m_s"])
+        )
+        if len(port.observed) == self.leg_count:
+            self._prepare_observed(port)
+
+    def _prepare_observed(self, port: LegPort) -> None:
+        """Hand a ``needs_all_feedback`` unit the other legs' values, then prepare and send."""
+        k = self.cycle
+        if port.desired_all is None:  # pragma: no cover - set for every such port
+            raise ConfigError(f"leg {port.leg}: port has no desired table for all legs")
+        row = port.desired_all[k]
+        for leg in range(1, self.leg_count + 1):
+            seen = port.commands.get(leg)
+            fresh = seen is not None and seen[0] == k - 1
+            port.unit.observe_command(leg, seen[1] if fresh and seen is not None else None)
+        for leg in range(1, self.leg_count + 1):
+            if leg != port.leg:
+                got = port.observed.get(leg)
+                if got is None:
+                    port.others_missing += 1
+                port.unit.observe(leg, got, row[leg - 1])
+        self._prepare_and_send(port, port.observed[port.leg])
+
+    def _prepare_and_send(self, port: LegPort, measurement: Measurement) -> None:
+        k = self.cycle
         ex = port.unit.prepare(k * self.period_s, measurement, port.desired[k])
         port.prepared_cycle = k
         c_dq = self._clip(ex.c_dq, self._c_dq_max, port, "exchange")
@@ -377,6 +451,14 @@ class ControllerNode:
         feedback sends nothing (the drive holds its last command)."""
         k = self.cycle
         for port in self.ports.values():
+            if (
+                port.prepared_cycle != k
+                and port.desired_all is not None
+                and 0 <= k < len(port.desired)
+                and port.observed_cycle == k
+                and port.leg in port.observed
+            ):
+                self._prepare_observed(port)  # own feedback in, another leg's missing
             if port.prepared_cycle != k:
                 if k >= 0:
                     port.stats.feedback_missing += 1

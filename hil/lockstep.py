@@ -5,6 +5,18 @@ Each participant owns its own python-can ``Bus`` on the configured interface and
 clock is the cycle counter: the master sends SYNC k, every node reacts to what it received
 until the bus is quiet, the controller's deadline hook runs, and only then SYNC k+1 goes out.
 Nothing reads the wall clock, so the frames are bit-identical from run to run.
+
+Two additions for experiments beyond the paper (both off by default):
+
+* ``LoopConfig.plant_overrides``: entries of the parameter file (dotted keys, e.g.
+  ``{"platform.mass_kg": 1825.35}``) changed for the *plant only*; the controllers, the
+  trajectory and the node keep the configuration's parameter file (an unknown payload, drive
+  noise, ...). The overridden file is validated like any parameter file.
+* ``LoopConfig.frame_loss``: each cyclic frame is lost on the bus with this probability
+  (seeded, deterministic: :class:`FrameDropper`); no participant receives it. SYNC is exempt:
+  in lock-step it is the plant's clock (one period per SYNC), so losing it would stop physical
+  time, which no rig does. The nodes' own counters (missing feedback, stale neighbours, held
+  commands, counter gaps) show the losses; ``stats["frames_dropped"]`` counts them.
 """
 
 from __future__ import annotations
@@ -12,6 +24,9 @@ from __future__ import annotations
 import hashlib
 import itertools
 import os
+import random
+import tomllib
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,19 +36,32 @@ import can
 import numpy as np
 
 from hil.controller_node import ControllerNode, CycleHook
-from hil.controllers.base import Desired, LegUnit, make_leg_units
+from hil.controllers.base import (
+    MODEL_PARAMS_KEY,
+    Desired,
+    LegUnit,
+    is_model_based,
+    make_leg_units,
+)
+from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import HilError
 from hil.protocol.busload import check_budget
-from hil.protocol.codec import Decoded, Protocol
+from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
 from hil.protocol.profiles import Profile, load_profile
 from hil.protocol.schedule import heartbeat_due
 from hil.record import McapRecorder
 from hil.runlog import RunLog
 from hil.trajectory import JointTable, JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
+from plant_emulator.errors import ParameterError
 from plant_emulator.kinematics import Kinematics
 from plant_emulator.node import EmulatorNode, TruthHook
-from plant_emulator.params import PlatformParams, load_params
+from plant_emulator.params import (
+    PlatformParams,
+    default_params_path,
+    load_params,
+    params_from_dict,
+)
 from plant_emulator.plant import Plant
 
 DEFAULT_PROFILE = "fd-1M-8M"
@@ -103,6 +131,9 @@ class LoopConfig:
     record_path: Path | None = None
     trajectory: WorkspaceTrajectory | None = None  # None: the paper's, eqs. (30)-(34)
     initial_pose: Sequence[float] | None = None  # None: at rest at the trajectory's start
+    plant_overrides: Mapping[str, object] = field(default_factory=dict)  # plant only
+    frame_loss: float = 0.0  # probability that a cyclic frame (not SYNC) is lost on the bus
+    frame_loss_seed: int = 0
 
 
 @dataclass
@@ -166,6 +197,7 @@ class RunSetup:
     table: JointTable
     desired: list[tuple[Desired, ...]]
     start_pose: np.ndarray
+    plant_params: PlatformParams | None = None  # None: the plant is ``params`` too
 
     @property
     def period_s(self) -> float:
@@ -174,6 +206,23 @@ class RunSetup:
     @property
     def cycles(self) -> int:
         return len(self.desired)
+
+
+def overridden_params(path: str | Path | None, overrides: Mapping[str, object]) -> PlatformParams:
+    """The parameter file at ``path`` (None: the shipped one) with dotted-key ``overrides``,
+    validated like any parameter file; a key that is not in the file is refused."""
+    source = Path(path) if path is not None else default_params_path()
+    data = tomllib.loads(source.read_text(encoding="utf-8"))
+    for key, value in overrides.items():
+        *tables, leaf = key.split(".")
+        node: Any = data
+        for name in tables:
+            node = node.get(name) if isinstance(node, dict) else None
+        if not isinstance(node, dict) or leaf not in node:
+            raise ParameterError(f"plant override '{key}': value {value!r} names no parameter")
+        node[leaf] = value
+    label = ", ".join(f"{k}={v}" for k, v in overrides.items())
+    return params_from_dict(data, source=f"{source} with plant overrides {label}")
 
 
 def prepare(cfg: LoopConfig) -> RunSetup:
@@ -192,6 +241,11 @@ def prepare(cfg: LoopConfig) -> RunSetup:
         stroke_m=(params.stroke_min_m, params.stroke_max_m),
     )
     start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
+    if not 0.0 <= cfg.frame_loss < 1.0:
+        raise HilError(f"frame_loss: value {cfg.frame_loss!r} outside 0 .. 1 (a probability)")
+    plant_params = (
+        overridden_params(cfg.params_path, cfg.plant_overrides) if cfg.plant_overrides else None
+    )
     return RunSetup(
         profile,
         protocol,
@@ -200,11 +254,13 @@ def prepare(cfg: LoopConfig) -> RunSetup:
         table,
         [table.desired(k) for k in range(len(table))],
         np.asarray(start, dtype=float),
+        plant_params,
     )
 
 
 def make_driven_plant(setup: RunSetup, cfg: LoopConfig) -> DrivenPlant:
-    plant = Plant(setup.params, substeps=cfg.substeps)
+    params = setup.plant_params if setup.plant_params is not None else setup.params
+    plant = Plant(params, substeps=cfg.substeps)
     plant.set_state(setup.start_pose)
     return DrivenPlant(plant)
 
@@ -234,7 +290,10 @@ def make_controller(
     on_command: CycleHook | None = None,
 ) -> ControllerNode:
     """The leg units ``legs`` of controller ``cfg.controller`` (the caller attaches the bus)."""
-    units = make_leg_units(cfg.controller, cfg.controller_config, period_s=setup.period_s)
+    config = dict(cfg.controller_config)
+    if is_model_based(cfg.controller) and cfg.params_path is not None:
+        config.setdefault(MODEL_PARAMS_KEY, str(cfg.params_path))  # the controller's model
+    units = make_leg_units(cfg.controller, config, period_s=setup.period_s)
     return ControllerNode(
         {leg: units[leg - 1] for leg in legs},
         setup.desired,
@@ -249,6 +308,36 @@ def make_controller(
 
 
 Injector = Callable[[int], Sequence[can.Message]]
+
+
+class FrameDropper:
+    """Seeded, deterministic frame loss: frame (cycle, identifier) is lost with ``rate``.
+
+    The decision for a frame is drawn once, when a receiver first sees it, and then holds for
+    every receiver (the frame is lost on the bus, not by one node). Lock-step delivers frames in
+    a fixed order, so the same seed loses the same frames on every run. The cycle of a frame is
+    its simulated time stamp over the period (every node stamps its frames so).
+    """
+
+    def __init__(self, rate: float, seed: int, period_s: float, exempt: set[int]) -> None:
+        self.rate = rate
+        self.period_s = period_s
+        self.exempt = frozenset(exempt)
+        self._rng = random.Random(seed)
+        self._decided: dict[tuple[int, int], bool] = {}
+        self.dropped: Counter[int] = Counter()
+
+    def drops(self, msg: can.Message) -> bool:
+        fid = msg.arbitration_id
+        if fid in self.exempt:
+            return False
+        key = (round(msg.timestamp / self.period_s), fid)
+        lost = self._decided.get(key)
+        if lost is None:
+            lost = self._decided[key] = self._rng.random() < self.rate
+            if lost:
+                self.dropped[fid] += 1
+        return lost
 
 
 def run_lockstep(
@@ -279,6 +368,7 @@ def run_lockstep(
     force = np.zeros((n, 6))
     coupling = np.ones((n, 6))
     gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
+    estimates = np.full((n, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S replicas)
 
     def on_truth(cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
         if cycle < n:
@@ -300,6 +390,8 @@ def run_lockstep(
             for key in GAIN_KEYS:
                 if key in state:
                     gains[key][cycle, leg - 1] = state[key]
+            if ESTIMATE_KEYS[0] in state:
+                estimates[cycle, leg - 1] = [state[key] for key in ESTIMATE_KEYS]
 
     recorder = None
     if cfg.record_path is not None:
@@ -338,6 +430,7 @@ def run_lockstep(
             (emulator.bus, emulator.handle),
             (tap.bus, tap.handle),
         )
+        dropper: FrameDropper | None = None
 
         def drain() -> None:
             busy = True
@@ -345,13 +438,18 @@ def run_lockstep(
                 busy = False
                 for bus, handle in participants:
                     while (msg := bus.recv(timeout=0)) is not None:
-                        handle(msg)
                         busy = True
+                        if dropper is not None and dropper.drops(msg):
+                            continue
+                        handle(msg)
 
         controller.start_network()
         drain()
         if not controller.network_ready():
             raise HilError(f"start-up: no answer to NMT start from {controller.missing_nodes()}")
+        if cfg.frame_loss > 0:  # cyclic operation only: the start-up handshake is not lossy
+            sync_ids = {protocol.message(name).frame_id for name in (SYNC, SYNC_FD)}
+            dropper = FrameDropper(cfg.frame_loss, cfg.frame_loss_seed, setup.period_s, sync_ids)
         for k in range(n):
             controller.send_sync(k)
             if foreign is not None and injector is not None:
@@ -374,6 +472,25 @@ def run_lockstep(
             coupling,
             gains={k: v for k, v in gains.items() if np.any(v)},
         )
+        replica_spread = None
+        if not np.all(np.isnan(estimates)):
+            # leg 1's replica (a cycle without its command holds the previous estimate)
+            est = estimates[:, 0].copy()
+            for k in range(1, n):
+                if np.isnan(est[k, 0]):
+                    est[k] = est[k - 1]
+            log.estimates = est
+            log.estimate_labels = list(PARAMETER_LABELS)
+            log.estimate_truth = true_parameters(plant.params)
+            # how far the six replicas' estimates drift apart (0 on a lossless bus)
+            rel = np.abs(estimates - estimates[:, :1]) / np.abs(est[:, None])
+            per_cycle = np.nan_to_num(rel, nan=0.0).max(axis=(1, 2))
+            late = per_cycle[table.times_s >= workspace.start_s + 1.0 - 1e-12]
+            replica_spread = {
+                "max": float(per_cycle.max()),
+                "max_after_1s": float(late.max()) if late.size else 0.0,
+                "end": float(per_cycle[-1]),
+            }
         stats = {
             "cycles": n,
             "frames_on_bus": tap.count,
@@ -391,6 +508,18 @@ def run_lockstep(
             "drive_saturations": driven.drives.saturated_count.tolist(),
             "lost_frames_controller": controller.decoder.lost_frames,
         }
+        if dropper is not None:
+            stats["frames_dropped"] = sum(dropper.dropped.values())
+            stats["frames_dropped_by_message"] = {
+                protocol.by_id(fid).name: c  # type: ignore[union-attr]
+                for fid, c in sorted(dropper.dropped.items())
+            }
+        if any(p.desired_all is not None for p in controller.ports.values()):
+            stats["ports_others_feedback_missing"] = {
+                leg: p.others_missing for leg, p in controller.ports.items()
+            }
+        if replica_spread is not None:
+            stats["estimate_replica_spread_rel"] = replica_spread  # relative, max over params
         return RunResult(cfg, profile, log, tap.frames, stats)
     finally:
         for bus in buses:

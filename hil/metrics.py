@@ -67,23 +67,41 @@ def table2(
     return {name: float(v) for name, v in zip(ROWS, values, strict=True)}
 
 
-def comparison_markdown(results: Mapping[str, Mapping[str, float]]) -> str:
-    """Paper's values and ours side by side, each of ours with its ratio to the paper's."""
+def comparison_markdown(
+    results: Mapping[str, Mapping[str, float]], paper_keys: Mapping[str, str] | None = None
+) -> str:
+    """Paper's values and ours side by side, each of ours with its ratio to the paper's.
+
+    ``paper_keys`` maps a column name to the paper's controller it is compared with (default:
+    the same name; e.g. ``{"fafs@500Hz": "fafs"}``); a controller the paper does not have gets
+    "-" for the paper's value and the ratio.
+    """
     names = list(results)
-    head = "| error | " + " | ".join(f"paper {n} | ours {n} | ratio" for n in names) + " |"
+    keys = {n: (paper_keys or {}).get(n, n) for n in names}
+    head = "| error | " + " | ".join(f"paper {keys[n]} | ours {n} | ratio" for n in names) + " |"
     sep = "|---|" + "---|---|---|" * len(names)
     lines = [head, sep]
     for row in ROWS:
         cells = [f"{row} ({UNITS[row]})" if UNITS[row] else row]
         for n in names:
             ours = results[n][row]
-            paper = PAPER_TABLE2.get(n, {}).get(row)
+            paper = PAPER_TABLE2.get(keys[n], {}).get(row)
             if paper is None:
-                cells += ["-", f"{ours:.4f}", "-"]
+                cells += ["-", _value(ours), "-"]
             else:
-                cells += [f"{paper:.4f}", f"{ours:.4f}", f"{ours / paper:.2f}"]
+                ratio = ours / paper
+                cells += [
+                    f"{paper:.4f}",
+                    _value(ours),
+                    f"{ratio:.2f}" if ratio >= 0.1 else f"{ratio:.1g}",
+                ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _value(x: float) -> str:
+    """Four decimals as the paper prints; two significant digits below 1e-3 (not 0.0000)."""
+    return f"{x:.4f}" if x >= 1e-3 or x == 0 else f"{x:.2g}"
 
 
 def within_factor(

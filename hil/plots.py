@@ -106,20 +106,26 @@ def write_figures(runs: Mapping[str, RunLog], out_dir: Path) -> list[Path]:
             ax.grid(True, alpha=0.3)
         written.append(_save(plt, fig, out_dir / f"fig8_adaptive_laws_{n}.png"))
     for n in names:
-        run = runs[n]
-        if run.estimates is None:
-            continue
-        plt = _pyplot()
-        fig, axes = plt.subplots(1, run.estimates.shape[1], figsize=(12, 3.5))
-        fig.suptitle(f"Fig. 9: parameter estimates ({n})")
-        labels = run.estimate_labels or [f"theta{i}" for i in range(run.estimates.shape[1])]
-        truth = run.estimate_truth
-        for j, ax in enumerate(np.atleast_1d(axes)):
-            ax.plot(run.t_s, run.estimates[:, j], label="estimate")
-            if truth is not None:
-                ax.axhline(truth[j], color="k", ls=":", label="true")
-            ax.set_title(labels[j])
-            ax.set_xlabel("t (s)")
-            ax.grid(True, alpha=0.3)
-        written.append(_save(plt, fig, out_dir / f"fig9_estimates_{n}.png"))
+        if runs[n].estimates is not None:
+            written.append(write_estimates_figure(runs[n], n, out_dir / f"fig9_estimates_{n}.png"))
     return written
+
+
+def write_estimates_figure(run: RunLog, name: str, path: Path) -> Path:
+    """Fig. 9: a run's parameter estimates against the plant's true values."""
+    if run.estimates is None:
+        raise ValueError(f"run {name!r} carries no parameter estimates")
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, run.estimates.shape[1], figsize=(12, 3.5))
+    fig.suptitle(f"Fig. 9: parameter estimates ({name})")
+    labels = run.estimate_labels or [f"theta{i}" for i in range(run.estimates.shape[1])]
+    truth = run.estimate_truth
+    for j, ax in enumerate(np.atleast_1d(axes)):
+        ax.plot(run.t_s, run.estimates[:, j], label="estimate")
+        if truth is not None:
+            ax.axhline(truth[j], color="k", ls=":", label="true")
+        ax.set_title(labels[j])
+        ax.set_xlabel("t (s)")
+        ax.grid(True, alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    return _save(plt, fig, path)

@@ -395,9 +395,9 @@ def test_config_refused(config: dict[str, object], match: str) -> None:
 
 
 def test_registry() -> None:
-    assert {"fafs", "pid"} <= set(controller_names())
-    with pytest.raises(ControllerConfigError, match="'ccc' is not known"):
-        make_leg_units("ccc", {})
+    assert {"fafs", "as", "ccc", "pid"} <= set(controller_names())
+    with pytest.raises(ControllerConfigError, match="'lqr' is not known"):
+        make_leg_units("lqr", {})
     with pytest.raises(ControllerConfigError, match="leg_count"):
         make_leg_units("fafs", {}, leg_count=0)
     with pytest.raises(ControllerConfigError, match="period_s"):

@@ -25,7 +25,10 @@ platform's state for its regressor): a unit class with ``needs_all_feedback = Tr
 given every other leg's feedback of the cycle. Before ``prepare`` the node calls
 ``unit.observe(leg, measurement, desired)`` once for each other leg (1-based, in leg order),
 with that leg's decoded FEEDBACK frame of the cycle (``None`` if it did not arrive) and its
-desired values; the unit keeps what it needs. Other units never receive ``observe``.
+desired values; and, first, ``unit.observe_command(leg, force_n)`` for every leg (its own
+included) with the force commanded in the previous cycle as the bus carried it (``None`` if
+the frame was not seen: the drive holds its last command). The unit keeps what it needs.
+Other units never receive either call.
 
 Controllers are looked up by name in a registry (:func:`make_leg_units`). Built-ins are
 resolved lazily from :data:`_BUILTIN` (``"module:function"``) so importing this module has no
@@ -232,7 +235,35 @@ class LegUnit(ABC):
             )
         self._observe(leg, measured, wanted)
 
-    def _observe(self, leg: int, measurement: Measurement | None, desired: Desired) -> None:
+    def observe_command(self, leg: int, force_n: float | None) -> None:
+        """The force leg ``leg`` was commanded in the previous cycle, as the bus carried it
+        (``None``: not seen); only for units with ``needs_all_feedback``."""
+        if not self.needs_all_feedback:
+            raise ControllerStateError(
+                f"leg {self._leg_index + 1}: {self.controller_name} does not take the legs' "
+                "commands (needs_all_feedback is False)"
+            )
+        if isinstance(leg, bool) or not isinstance(leg, int) or not 1 <= leg <= self._leg_count:
+            raise ControllerInputError(
+                f"leg {self._leg_index + 1}: commanded leg {leg!r} outside 1 .. {self._leg_count}"
+            )
+        if force_n is not None and not (
+            isinstance(force_n, int | float) and math.isfinite(force_n)
+        ):
+            raise ControllerInputError(
+                f"leg {self._leg_index + 1}: command of leg {leg}: force {force_n!r} must be a "
+                "finite number or None"
+            )
+        self._observe_command(leg, None if force_n is None else float(force_n))
+
+    def _observe_command(  # noqa: B027 - optional hook, as _observe
+        self, leg: int, force_n: float | None
+    ) -> None:
+        """Keep a leg's last command (units with ``needs_all_feedback`` override this)."""
+
+    def _observe(  # noqa: B027 - an optional hook: only needs_all_feedback units override it
+        self, leg: int, measurement: Measurement | None, desired: Desired
+    ) -> None:
         """Keep another leg's values (units with ``needs_all_feedback`` override this)."""
 
     def state(self) -> dict[str, float]:

@@ -1,0 +1,142 @@
+"""``hil compare`` end to end (short), and the beyond-paper machinery: plant overrides (payload,
+noise) that leave the controllers alone, and seeded frame loss that the nodes count."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.cli import main
+from hil.compare import CONTROLLERS, noise_overrides, ordering, payload_overrides
+from hil.lockstep import (
+    LoopConfig,
+    RunResult,
+    make_controller,
+    make_driven_plant,
+    prepare,
+    run_lockstep,
+)
+from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown
+from plant_emulator.errors import ParameterError
+from plant_emulator.params import PlatformParams
+
+
+@pytest.fixture(scope="module")
+def compare_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("compare")
+    assert main(["compare", "--out", str(out), "--duration-s", "1.2", "--jobs", "2"]) == 0
+    return out
+
+
+def test_compare_writes_every_file_with_four_entries(compare_dir: Path) -> None:
+    results = json.loads((compare_dir / "results.json").read_text())
+    assert list(results) == list(CONTROLLERS) == ["fafs", "as", "ccc", "pid"]
+    for table in results.values():
+        assert list(table) == list(ROWS)
+        assert all(isinstance(v, float) and v >= 0 for v in table.values())
+    stats = json.loads((compare_dir / "stats.json").read_text())
+    assert list(stats) == list(CONTROLLERS)
+    assert all(s["cycles"] == 1201 and s["emulator_missing_commands"] == {} for s in stats.values())
+    table2 = (compare_dir / "table2.md").read_text()
+    head = table2.splitlines()[0]
+    for name in CONTROLLERS:
+        assert f"ours {name}" in head
+    assert "| Z (m) | 0.0056 |" in table2 and "| 0.0170 |" in table2 and "| 0.0095 |" in table2
+    report = (compare_dir / "report.md").read_text()
+    assert "## The paper's ordering, on our numbers" in report
+    assert "A-S estimates at t = 1.20 s" in report
+    figures = sorted(p.name.split("_")[0] for p in compare_dir.glob("fig*.png"))
+    assert figures == ["fig2", "fig3", "fig4", "fig5", "fig6", "fig7", "fig8", "fig9"]
+    assert (compare_dir / "fig9_estimates_as.png").stat().st_size > 10_000
+
+
+def test_compare_results_are_those_of_single_runs(compare_dir: Path) -> None:
+    """A run in a worker process gives the same numbers as the same run in this process."""
+    results = json.loads((compare_dir / "results.json").read_text())
+    alone = run_lockstep(LoopConfig(controller="pid", duration_s=1.2)).log.table2()
+    assert results["pid"] == alone
+
+
+def test_ordering_and_paper_columns() -> None:
+    order = ordering(PAPER_TABLE2)  # the paper's own Table 2 satisfies the paper's claims
+    assert order["fafs_sync_vs_pid"]["below"] == 6
+    assert order["as_sync_vs_pid"]["below"] == 6
+    assert order["fafs_at_or_below_as_rows"] == 18
+    md = comparison_markdown({"fafs@500Hz": PAPER_TABLE2["fafs"]}, {"fafs@500Hz": "fafs"})
+    assert "| paper fafs | ours fafs@500Hz | ratio |" in md
+    assert "| X (m) | 0.0030 | 0.0030 | 1.00 |" in md
+    assert "| eps1 | - | 2.1e-05 | - |" in comparison_markdown({"ccc": {r: 2.1e-5 for r in ROWS}})
+
+
+def test_payload_override_changes_the_plant_not_the_controllers(
+    params: PlatformParams,
+) -> None:
+    overrides = payload_overrides(params)
+    cfg = LoopConfig(controller="pid", duration_s=0.05, plant_overrides=overrides)
+    setup = prepare(cfg)
+    assert setup.params.platform_mass_kg == params.platform_mass_kg  # the controllers' file
+    assert setup.plant_params is not None
+    assert setup.plant_params.platform_mass_kg == pytest.approx(1.5 * 1216.9)
+    assert np.allclose(
+        setup.plant_params.platform_inertia_kg_m2, 1.5 * np.asarray(params.platform_inertia_kg_m2)
+    )
+    plant = make_driven_plant(setup, cfg).plant
+    nominal = make_driven_plant(prepare(LoopConfig(duration_s=0.05)), cfg).plant
+    assert plant.equilibrium_forces().sum() > nominal.equilibrium_forces().sum() + 5000
+    # the controllers are built from the nominal configuration, payload or not
+    pid = make_controller(setup, cfg).ports[1].unit.state()
+    nominal_setup = prepare(LoopConfig(controller="pid", duration_s=0.05))
+    pid_nominal = make_controller(nominal_setup, cfg).ports[1].unit.state()
+    assert pid["integral_force_n"] == pid_nominal["integral_force_n"]
+    # A-S's truth for Fig. 9 is the plant's, its start and model the nominal ones
+    run = run_lockstep(LoopConfig(controller="as", duration_s=0.05, plant_overrides=overrides))
+    assert run.log.estimate_truth is not None
+    assert run.log.estimate_truth[0] == pytest.approx(1825.35)
+    assert run.log.estimates is not None and run.log.estimates[0, 0] < 1300
+
+
+def test_noise_override_and_unknown_keys(params: PlatformParams) -> None:
+    noisy = prepare(LoopConfig(duration_s=0.05, plant_overrides=noise_overrides(params)))
+    assert noisy.plant_params is not None
+    assert noisy.plant_params.drive.position_noise_m == params.drive.position_resolution_m == 1e-6
+    assert noisy.plant_params.drive.velocity_noise_m_s == 1e-5
+    with pytest.raises(ParameterError, match=r"platform\.mass_typo"):
+        prepare(LoopConfig(plant_overrides={"platform.mass_typo": 1.0}))
+    with pytest.raises(ParameterError, match="must be > 0"):
+        prepare(LoopConfig(plant_overrides={"platform.mass_kg": -1.0}))
+
+
+@pytest.fixture(scope="module")
+def lossy() -> RunResult:
+    return run_lockstep(LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=1))
+
+
+def test_frame_loss_is_counted_and_the_run_completes(lossy: RunResult) -> None:
+    stats = lossy.stats
+    dropped = stats["frames_dropped_by_message"]
+    assert stats["frames_dropped"] == sum(dropped.values()) > 5
+    assert "SYNC_FD" not in dropped
+    assert len(lossy.log.t_s) == stats["cycles"] == 1201
+    assert lossy.log.table2()["Z"] < 0.01  # the loop kept running
+    ports = stats["ports"]
+    held = stats["emulator_missing_commands"]
+    for leg in range(1, 7):
+        fb = dropped.get(f"FEEDBACK_FD_{leg}", 0)
+        cmd = dropped.get(f"UNIT_{leg}", 0)
+        # a lost feedback: the unit sends nothing that cycle; either loss: the drive holds
+        assert ports[leg]["feedback_missing"] == fb
+        assert fb + cmd - 1 <= held.get(leg, 0) <= fb + cmd
+    assert sum(p["neighbour_stale"] for p in ports.values()) > 0
+    assert stats["lost_frames_controller"] > 0  # the E2E counters saw the gaps
+
+
+def test_frame_loss_is_seeded(lossy: RunResult) -> None:
+    again = run_lockstep(LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=1))
+    assert again.frames == lossy.frames
+    other = run_lockstep(LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=2))
+    assert other.stats["frames_dropped_by_message"] != lossy.stats["frames_dropped_by_message"]
+    lossless = run_lockstep(LoopConfig(duration_s=0.1))
+    assert "frames_dropped" not in lossless.stats
