@@ -104,7 +104,8 @@ class LegPort:
             del per_cycle[old]
 
     def fresh(self, leg: int, cycle: int) -> bool:
-        return cycle in self.received.get(leg, {})
+        per_cycle = self.received.get(leg)
+        return per_cycle is not None and cycle in per_cycle
 
     def neighbour(self, leg: int, cycle: int) -> tuple[Exchange, bool]:
         """The neighbour's exchange of ``cycle``, else the last one held (stale)."""
@@ -195,26 +196,31 @@ class ControllerNode:
             }
         )
         self.expected_nodes = frozenset(self._heartbeats.values())
-        self._listened = frozenset(
-            {self._sync_id, *self._feedback, *self._feedback_all, *self._exchange}
-            | {*self._command_ids, self._nmt_id}
-            | (set(self._heartbeats) if sync_master else set())
-        )
+        # What this node subscribes to (kernel filters and the check in handle()). The master
+        # neither needs its own SYNC back nor the commands of the legs it hosts (it knows what
+        # it sent); it waits for the other legs' commands and every node's heartbeat.
+        ids = {self._nmt_id, *self._feedback, *self._feedback_all, *self._exchange}
+        if not sync_master:
+            ids.add(self._sync_id)
+        else:
+            ids |= {fid for fid, leg in self._command_ids.items() if leg not in self.ports}
+            ids |= set(self._heartbeats)
+        if self._command_watch:
+            ids |= set(self._command_ids)  # every leg's command, for needs_all_feedback units
+        self._listened = frozenset(ids)
 
     # --- bus plumbing ------------------------------------------------------------------------
     def can_filters(self) -> list[dict[str, int]]:
-        """Kernel filters: SYNC, own feedback (every leg's for a ``needs_all_feedback`` unit),
-        neighbours' exchange, (master) all commands.
+        """Kernel filters: NMT, own feedback (every leg's for a ``needs_all_feedback`` unit),
+        neighbours' exchange; SYNC (not the master); the other legs' commands and the
+        heartbeats (the master).
 
         The node's bus must receive its own frames (``receive_own_messages=True``): a unit's
         exchange reaches a neighbour hosted in the same process through the bus, like any other.
         """
-        ids = {self._nmt_id, self._sync_id, *self._feedback, *self._feedback_all, *self._exchange}
-        if self.sync_master:
-            ids |= set(self._command_ids) | set(self._heartbeats)
-        if self._command_watch:
-            ids |= set(self._command_ids)  # every leg's command, for needs_all_feedback units
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
+        return [
+            {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._listened)
+        ]
 
     def _send(self, msg: can.Message) -> None:
         msg.timestamp = max(self.cycle, 0) * self.period_s
@@ -269,27 +275,9 @@ class ControllerNode:
             if len(self.rejected) < 1000:
                 self.rejected.append(str(result))
             return
-        if fid == self._nmt_id:
-            if not self.sync_master and result.values["command"] == NMT_START:
-                self._announce()
-            return
-        node = self._heartbeats.get(fid)
-        if node is not None:
-            if result.values["state"] == NMT_OPERATIONAL:
-                self.present.add(node)
-            return
-        if fid == self._sync_id:
-            if not self.sync_master:
-                self._on_sync(int(result.values["cycle_counter"]))
-            return
-        port = self._feedback.get(fid)
+        port = self._feedback.get(fid)  # the hot path first: feedback, then exchange
         if port is not None:
             self._on_feedback(port, result)
-            return
-        watched = self._feedback_all.get(fid)
-        if watched is not None:
-            for p in watched[1]:
-                self._on_any_feedback(p, watched[0], result)
             return
         ex = self._exchange.get(fid)
         if ex is not None:
@@ -301,6 +289,26 @@ class ControllerNode:
                 p.store(nb, cycle, value)
                 if not self.fd:
                     self._try_finish(p)
+            if not self.fd:
+                return  # classical EXCHANGE frames carry no command
+        if fid == self._sync_id:
+            if not self.sync_master:
+                self._on_sync(int(result.values["cycle_counter"]))
+            return
+        if fid == self._nmt_id:
+            if not self.sync_master and result.values["command"] == NMT_START:
+                self._announce()
+            return
+        node = self._heartbeats.get(fid)
+        if node is not None:
+            if result.values["state"] == NMT_OPERATIONAL:
+                self.present.add(node)
+            return
+        watched = self._feedback_all.get(fid)
+        if watched is not None:
+            for p in watched[1]:
+                self._on_any_feedback(p, watched[0], result)
+            return
         leg = self._command_ids.get(fid)
         if leg is not None and self.sync_master and result.counter is not None:
             self._note_command(leg, int(result.counter))
