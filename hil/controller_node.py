@@ -173,7 +173,6 @@ class ControllerNode:
             for nb in (prev_leg, next_leg):
                 fid = protocol.message(ex_pattern.format(leg=nb)).frame_id
                 self._exchange.setdefault(fid, (nb, []))[1].append(port)
-        self.cycles_planned = len(desired)
         self._command_watch = [p for p in self.ports.values() if p.desired_all is not None]
         # remote legs' command frames (another process hosts them): the master waits for them
         self._command_ids = {
@@ -255,6 +254,8 @@ class ControllerNode:
         if not self.sync_master:
             raise ConfigError("send_sync: this controller node is not the SYNC master")
         self._commands_seen.setdefault(cycle, set())
+        for old in [c for c in self._commands_seen if c < cycle - 2]:
+            del self._commands_seen[old]  # bounded memory on a long realtime run
         self._on_sync(cycle)  # our own frames are not looped back to us
         self._send(self.protocol.encode_sync(cycle, fd=self.fd))
 

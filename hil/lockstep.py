@@ -364,7 +364,6 @@ def run_lockstep(
     plant = driven.plant
 
     pose = np.zeros((n, 6))
-    applied = np.zeros((n, 6))
     force = np.zeros((n, 6))
     coupling = np.ones((n, 6))
     gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
@@ -373,7 +372,6 @@ def run_lockstep(
     def on_truth(cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
         if cycle < n:
             pose[cycle] = p
-            applied[cycle] = f_applied
             if recorder is not None:
                 recorder.record_signals(
                     "/emulator/truth",
