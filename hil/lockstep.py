@@ -25,6 +25,7 @@ import hashlib
 import itertools
 import os
 import random
+import time
 import tomllib
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -65,6 +66,8 @@ from plant_emulator.params import (
 from plant_emulator.plant import Plant
 
 DEFAULT_PROFILE = "fd-1M-8M"
+KERNEL_QUIET_S = 0.0005
+KERNEL_GIVE_UP_S = 2.0
 GAIN_KEYS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
 _channel_ids = itertools.count()
 
@@ -393,19 +396,26 @@ def run_lockstep(
 
     recorder = None
     if cfg.record_path is not None:
+        dbc_text = Path(protocol.source).read_text(encoding="utf-8")
         recorder = McapRecorder(
             cfg.record_path,
             metadata={
                 "controller": cfg.controller,
                 "controller_config": repr(dict(cfg.controller_config)),
                 "profile": profile.name,
+                "profile_arg": str(cfg.profile),
                 "rate_hz": str(profile.rate_hz),
                 "duration_s": str(cfg.duration_s),
                 "params": params.source,
                 "interface": cfg.bus.interface,
                 "mode": "lock-step",
+                # for `hil replay --against-controller` (hil/replay.py)
+                "dbc_sha256": hashlib.sha256(dbc_text.encode("utf-8")).hexdigest(),
+                "params_path": "" if cfg.params_path is None else str(cfg.params_path),
+                "blend_s": repr(cfg.blend_s),
+                "trajectory": "paper" if cfg.trajectory is None else "custom",
             },
-            dbc_text=Path(protocol.source).read_text(encoding="utf-8"),
+            dbc_text=dbc_text,
         )
     buses: list[can.BusABC] = []
     try:
@@ -430,19 +440,41 @@ def run_lockstep(
         )
         dropper: FrameDropper | None = None
 
-        def drain() -> None:
+        def drain() -> bool:
+            handled = False
             busy = True
             while busy:
                 busy = False
                 for bus, handle in participants:
                     while (msg := bus.recv(timeout=0)) is not None:
-                        busy = True
+                        busy = handled = True
                         if dropper is not None and dropper.drops(msg):
                             continue
                         handle(msg)
+            return handled
+
+        # python-can's virtual bus delivers inside send(): one drain is the whole exchange. A
+        # kernel bus (SocketCAN) delivers a moment later, so there the loop also waits until
+        # the step is done and the bus has been quiet for KERNEL_QUIET_S (bounded by
+        # KERNEL_GIVE_UP_S, after which the deadline hook closes the cycle as usual).
+        kernel_bus = cfg.bus.interface != "virtual"
+
+        def settle(done: Callable[[], bool], quiet_s: float = KERNEL_QUIET_S) -> None:
+            drain()
+            if not kernel_bus:
+                return
+            give_up = time.monotonic() + KERNEL_GIVE_UP_S
+            quiet_since = time.monotonic()
+            while time.monotonic() < give_up:
+                if drain():
+                    quiet_since = time.monotonic()
+                elif done() and time.monotonic() - quiet_since >= quiet_s:
+                    return
+                else:
+                    time.sleep(0.0002)
 
         controller.start_network()
-        drain()
+        settle(controller.network_ready)
         if not controller.network_ready():
             raise HilError(f"start-up: no answer to NMT start from {controller.missing_nodes()}")
         if cfg.frame_loss > 0:  # cyclic operation only: the start-up handshake is not lossy
@@ -453,11 +485,12 @@ def run_lockstep(
             if foreign is not None and injector is not None:
                 for msg in injector(k):
                     foreign.send(msg)
-            drain()
+            settle(lambda k=k: controller.cycle_complete(k))  # type: ignore[misc]
             controller.on_deadline()
             drain()
             if progress is not None:
                 progress(k)
+        settle(lambda: True, quiet_s=0.05)  # the tap's last frames
         q = np.array([plant.kinematics.inverse(p) for p in pose])
         pose_desired = np.array([workspace.sample(float(t))[0] for t in table.times_s])
         log = RunLog(

@@ -257,3 +257,12 @@ def test_full_transmit_queue_is_counted_not_lost(vcan_txfull_channel: str) -> No
             for k in range(attempts):
                 strict.send(proto.encode_sync(k))
         assert strict.retried == 3
+
+
+def test_in_process_lockstep_over_vcan_equals_the_virtual_bus(vcan_channel: str) -> None:
+    """The same in-process lock-step run (three sockets in one process) on SocketCAN and on
+    python-can's virtual bus: identical frames, configuration only."""
+    over_vcan = run_lockstep(
+        LoopConfig(duration_s=DURATION_S, bus=BusConfig("socketcan", vcan_channel))
+    ).frames
+    assert over_vcan == run_lockstep(LoopConfig(duration_s=DURATION_S)).frames
