@@ -372,6 +372,97 @@ def _run_compare(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "replay",
+        help="read a recorded run: against the controller, export, import",
+        description=(
+            "Read an MCAP log of a run (hil demo's run.mcap). --against-controller: feed the "
+            "logged drive frames to a fresh controller in lock-step and report every command "
+            "frame that differs from the logged one (exit status 1 on any difference). "
+            "--export OUT.{log,asc,blf,csv}: write the raw frames with python-can. "
+            "--import OUT.mcap: read LOG in any python-can format into an MCAP log. "
+            "A damaged log is processed as far as readable, then exit status 1."
+        ),
+    )
+    parser.add_argument("log", metavar="LOG", help="MCAP log (with --import: a python-can log)")
+    parser.add_argument(
+        "--against-controller",
+        action="store_true",
+        help="replay the drives' frames against the controller, compare its commands",
+    )
+    parser.add_argument(
+        "--set",
+        dest="controller_config",
+        type=_key_value,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a setting of the logged controller configuration, repeatable",
+    )
+    parser.add_argument(
+        "--accept-dbc-mismatch",
+        action="store_true",
+        help="go on with a log recorded with another DBC version",
+    )
+    parser.add_argument(
+        "--max-differences",
+        type=int,
+        default=50,
+        metavar="N",
+        help="print at most N differences (all are counted; default 50, 0: all)",
+    )
+    parser.add_argument(
+        "--export", metavar="OUT", help="write the raw frames (.log .asc .blf .csv)"
+    )
+    parser.add_argument(
+        "--import", dest="import_to", metavar="OUT.mcap", help="convert a python-can log to MCAP"
+    )
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from hil.replay import check_dbc, export_log, import_log, read_log, replay_against_controller
+
+    if args.import_to:
+        if args.against_controller or args.export:
+            raise HilError("replay: --import works alone (replay or export the MCAP it writes)")
+        try:
+            count = import_log(args.log, args.import_to)
+        except (OSError, ValueError) as exc:
+            raise HilError(f"replay: cannot import '{args.log}': {exc}") from exc
+        print(f"imported {count} frames from {args.log} into {args.import_to}")
+        return EXIT_OK
+    contents = read_log(args.log)
+    status = EXIT_OK
+    buses = sorted({bus for bus, _ in contents.frames})
+    print(f"{args.log}: {len(contents.frames)} frames read (buses: {', '.join(buses) or '-'})")
+    if args.export:
+        count = export_log(contents.frames, args.export)
+        print(f"exported {count} frames to {args.export}")
+    if args.against_controller:
+        protocol = Protocol.load()
+        warning = check_dbc(contents, protocol, accept_mismatch=args.accept_dbc_mismatch)
+        if warning:
+            print(warning, file=sys.stderr)
+        report = replay_against_controller(contents, dict(args.controller_config))
+        shown = report.differences
+        if args.max_differences > 0:
+            shown = shown[: args.max_differences]
+        for diff in shown:
+            print(f"  {diff}")
+        if len(shown) < len(report.differences):
+            print(f"  ... and {len(report.differences) - len(shown)} more")
+        if not report.network_ready:
+            print("warning: the controller saw no complete start-up handshake in the log")
+        print(report.summary())
+        if report.differences:
+            status = EXIT_PROBLEM
+    if contents.error is not None:
+        print(f"hil replay: error: {contents.error}", file=sys.stderr)
+        status = EXIT_PROBLEM
+    return status
+
+
 _Adder = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "busload": (_add_busload, _run_busload),
@@ -379,6 +470,7 @@ _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "run": (_add_run, _run_run),
     "emulate": (_add_emulate, _run_emulate),
     "compare": (_add_compare, _run_compare),
+    "replay": (_add_replay, _run_replay),
 }
 
 

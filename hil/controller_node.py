@@ -217,9 +217,7 @@ class ControllerNode:
         The node's bus must receive its own frames (``receive_own_messages=True``): a unit's
         exchange reaches a neighbour hosted in the same process through the bus, like any other.
         """
-        return [
-            {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._listened)
-        ]
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._listened)]
 
     def _send(self, msg: can.Message) -> None:
         msg.timestamp = max(self.cycle, 0) * self.period_s

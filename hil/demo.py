@@ -26,11 +26,16 @@ def run_demo(cfg: LoopConfig, out_dir: Path, *, plots: bool = True) -> dict[str,
     t0 = time.perf_counter()
     result: RunResult = run_lockstep(cfg)
     wall_run = time.perf_counter() - t0
-    table = result.log.table2()
     name = cfg.controller
+    short = result.log.t_s[-1] < 1.0 - 1e-12  # Table 2 starts at t = 1 s
+    table = {} if short else result.log.table2()
     write_results(out_dir / "results.json", {name: table})
-    paper = PAPER_TABLE2.get(name)
-    md = comparison_markdown({name: table})
+    paper = None if short else PAPER_TABLE2.get(name)
+    md = (
+        "(run shorter than 1 s: no Table 2, which starts at t = 1 s)"
+        if short
+        else comparison_markdown({name: table})
+    )
     (out_dir / "table2.md").write_text(md + "\n", encoding="utf-8")
     figures = write_figures({name: result.log}, out_dir) if plots else []
     stats = dict(result.stats)

@@ -231,8 +231,7 @@ def _realtime_master(
         den = sum((c - k_mean) ** 2 for c in ks)
         slope = sum((c - k_mean) * (t - t_mean) for c, t in sync_at) / den if den else period_s
     intervals = [
-        (t1 - t0_) / (k1 - k0) - period_s
-        for (k0, t0_), (k1, t1) in itertools.pairwise(sync_at)
+        (t1 - t0_) / (k1 - k0) - period_s for (k0, t0_), (k1, t1) in itertools.pairwise(sync_at)
     ]
     per_leg = {
         leg: {

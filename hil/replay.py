@@ -1,0 +1,470 @@
+"""``hil replay``: read a recorded run back; replay the drives' side against a controller;
+export to / import from the log formats python-can reads and writes.
+
+* :func:`read_log` reads an MCAP log written by :class:`~hil.record.McapRecorder` with the
+  *streaming* reader (no summary section needed): the metadata records and every raw frame of
+  the ``/can/<bus>/frames`` channels, in file order. A truncated or corrupt file is read as far
+  as it is readable; :attr:`LogContents.error` then says where it stopped (byte offset of the
+  end of the last complete record, frames read). A crash loses at most the open chunk.
+* :func:`replay_against_controller` is the firmware regression check: a fresh controller node,
+  built from the run's configuration in the log's ``run`` metadata (optionally changed), gets
+  the logged frames of the drives (every message whose DBC senders are all ``DRIVE_<i>``
+  nodes: NMT answers/heartbeats, feedback) in lock-step, its SYNCs driven from the logged
+  SYNC frames; every command frame it produces (COMMAND_i / UNIT_i) is compared with the
+  logged one of the same cycle and leg. The controller's own frames reach its co-hosted units
+  through a loopback, as on the bus with ``receive_own_messages``; the logged controller
+  frames are only compared, never fed.
+* :func:`export_log` writes the raw frames with python-can's ``can.Logger`` (``.log`` candump
+  -L, ``.asc``, ``.blf``, ``.csv``, ...); :func:`import_log` reads any ``can.LogReader`` format
+  into an MCAP with raw and decoded channels.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import struct
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+
+from hil.errors import HilError
+from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
+from hil.record import McapRecorder
+
+FRAMES_TOPIC_SUFFIX = "/frames"
+DEFAULT_BUS = "log"
+FORMATS_WITHOUT_FD = (".csv",)
+"""python-can's CSV has no FD/BRS columns: on import, a frame whose identifier and length match
+a DBC message takes the DBC's FD and BRS flags (any other frame stays classical)."""
+
+
+class DbcMismatchError(HilError):
+    """The log was recorded with another DBC than the current one."""
+
+
+@dataclass(frozen=True)
+class ReadError:
+    """Where reading a damaged log stopped."""
+
+    offset: int  # bytes: the end of the last complete record read
+    size: int  # bytes in the file
+    frames: int  # raw frames read before the error
+    detail: str
+
+    def __str__(self) -> str:
+        return (
+            f"log unreadable after byte {self.offset} of {self.size} "
+            f"({self.size - self.offset} bytes not read, {self.frames} frames read before): "
+            f"{self.detail}"
+        )
+
+
+@dataclass
+class LogContents:
+    """What a log holds: metadata by record name, raw frames by bus in file order."""
+
+    path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    frames: list[tuple[str, can.Message]] = field(default_factory=list)  # (bus, frame)
+    error: ReadError | None = None
+
+    @property
+    def run(self) -> dict[str, str]:
+        return self.metadata.get("run", {})
+
+
+def message_from_record(record: Mapping[str, Any]) -> can.Message:
+    """A ``can.Message`` from a ``/can/<bus>/frames`` record (:func:`hil.record.frame_record`)."""
+    return can.Message(
+        timestamp=float(record["timestamp"]),
+        arbitration_id=int(record["id"]),
+        is_extended_id=bool(record["extended"]),
+        is_fd=bool(record["fd"]),
+        bitrate_switch=bool(record["brs"]),
+        is_error_frame=bool(record["error"]),
+        is_remote_frame=bool(record["remote"]),
+        dlc=int(record["dlc"]),
+        data=bytes.fromhex(record["data"]),
+    )
+
+
+def read_log(path: str | Path) -> LogContents:
+    """Read an MCAP log as far as it is readable (``error`` set if it stopped early)."""
+    import json
+
+    path = Path(path)
+    contents = LogContents(path)
+    try:
+        size = path.stat().st_size
+        raw = open(path, "rb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise HilError(f"log '{path}': cannot be read ({exc.strerror})") from exc
+    frame_channels: dict[int, str] = {}
+    offset = 0
+    with raw:
+        # a BufferedReader is read as given (no read-ahead of its own): tell() is the end of
+        # the last record the streaming reader consumed
+        reader = StreamReader(raw, validate_crcs=True)
+        try:
+            for record in reader.records:
+                if isinstance(record, Metadata):
+                    contents.metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Channel):
+                    topic = record.topic
+                    if topic.startswith("/can/") and topic.endswith(FRAMES_TOPIC_SUFFIX):
+                        frame_channels[record.id] = topic[len("/can/") : -len(FRAMES_TOPIC_SUFFIX)]
+                elif isinstance(record, Message):
+                    bus = frame_channels.get(record.channel_id)
+                    if bus is not None:
+                        msg = message_from_record(json.loads(record.data))
+                        contents.frames.append((bus, msg))
+                offset = raw.tell()
+        except Exception as exc:  # truncated or corrupt: EndOfFile, CRC, zstd, JSON, ...
+            if isinstance(exc, EndOfFile | struct.error):
+                detail = "the file ends inside a record (truncated: a crash or a cut copy)"
+            else:
+                detail = f"corrupt record ({type(exc).__name__}: {exc})"
+            contents.error = ReadError(offset, size, len(contents.frames), detail)
+    return contents
+
+
+# --- DBC version -----------------------------------------------------------------------------
+def dbc_sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def current_dbc_sha256(protocol: Protocol) -> str:
+    return dbc_sha256(Path(protocol.source).read_text(encoding="utf-8"))
+
+
+def check_dbc(contents: LogContents, protocol: Protocol, *, accept_mismatch: bool) -> str | None:
+    """Refuse a log recorded with another DBC (its hash from the ``run`` metadata, else from
+    the ``dbc`` text); returns a warning when ``accept_mismatch`` let it through."""
+    logged = contents.run.get("dbc_sha256")
+    if logged is None and "text" in contents.metadata.get("dbc", {}):
+        logged = dbc_sha256(contents.metadata["dbc"]["text"])
+    current = current_dbc_sha256(protocol)
+    if logged == current:
+        return None
+    what = (
+        f"log '{contents.path}' was recorded with DBC sha256 {logged or '(none in the log)'}, "
+        f"the current DBC {protocol.source} has sha256 {current}"
+    )
+    if not accept_mismatch:
+        raise DbcMismatchError(f"{what}; refusing it (--accept-dbc-mismatch to go on anyway)")
+    return f"warning: {what}; going on (--accept-dbc-mismatch)"
+
+
+# --- replay against the controller -----------------------------------------------------------
+@dataclass(frozen=True)
+class Difference:
+    cycle: int
+    leg: int
+    message: str
+    logged: dict[str, float] | None  # None: no such frame in the log
+    new: dict[str, float] | None  # None: the controller did not send it
+
+    def __str__(self) -> str:
+        where = f"cycle {self.cycle} leg {self.leg} {self.message}"
+        if self.logged is None:
+            return f"{where}: not in the log, new force_n={_force(self.new)}"
+        if self.new is None:
+            return f"{where}: logged force_n={_force(self.logged)}, not sent by the controller"
+        changed = [k for k in self.logged if self.logged[k] != self.new.get(k)]
+        parts = [f"{k}: logged {self.logged[k]!r}, new {self.new.get(k)!r}" for k in changed]
+        return f"{where}: " + ("; ".join(parts) if parts else "payload differs (same values)")
+
+
+def _force(values: Mapping[str, float] | None) -> str:
+    return "?" if values is None else repr(values.get("force_n"))
+
+
+@dataclass
+class ReplayReport:
+    cycles: int
+    compared: int
+    differences: list[Difference]
+    frames_fed: int
+    network_ready: bool
+    controller: str
+    controller_config: dict[str, object]
+
+    def summary(self) -> str:
+        return (
+            f"replayed {self.cycles} cycles against controller {self.controller} "
+            f"{self.controller_config}: {self.frames_fed} drive frames fed, "
+            f"{self.compared} command frames compared, {len(self.differences)} differences"
+        )
+
+
+class _LoopbackBus(can.BusABC):
+    """The replayed controller's bus: what it sends is kept and looped back to it."""
+
+    def __init__(self, on_send: Callable[[can.Message], None]) -> None:
+        super().__init__(channel="replay")
+        self._on_send = on_send
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._on_send(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return None, False
+
+
+def drive_frame_ids(protocol: Protocol) -> frozenset[int]:
+    """Identifiers of the messages sent by the drives (every DBC sender a DRIVE_<i> node)."""
+    return frozenset(
+        lay.frame_id
+        for lay in protocol.messages
+        if lay.senders and all(s.startswith("DRIVE_") for s in lay.senders)
+    )
+
+
+def loop_config_from_log(
+    contents: LogContents, overrides: Mapping[str, object] | None = None
+) -> Any:
+    """The :class:`~hil.lockstep.LoopConfig` of the logged run (controller config changed by
+    ``overrides``)."""
+    from hil.lockstep import LoopConfig
+
+    run = contents.run
+    missing = [k for k in ("controller", "controller_config", "profile", "rate_hz", "duration_s")
+               if k not in run]  # fmt: skip
+    if missing:
+        raise HilError(f"log '{contents.path}': run metadata lacks {', '.join(missing)}")
+    if run.get("trajectory", "paper") != "paper":
+        raise HilError(
+            f"log '{contents.path}': recorded with a custom trajectory, which the log does not "
+            "hold; replay against the controller supports the paper's trajectory only"
+        )
+    try:
+        config = ast.literal_eval(run["controller_config"])
+    except (ValueError, SyntaxError) as exc:
+        raise HilError(
+            f"log '{contents.path}': controller_config {run['controller_config']!r} unreadable"
+        ) from exc
+    if not isinstance(config, dict):
+        raise HilError(f"log '{contents.path}': controller_config is not a dict")
+    config.update(overrides or {})
+    params_path = run.get("params_path") or None
+    return LoopConfig(
+        controller=run["controller"],
+        controller_config=config,
+        profile=run.get("profile_arg", run["profile"]),
+        rate_hz=float(run["rate_hz"]),
+        duration_s=float(run["duration_s"]),
+        params_path=params_path,
+        blend_s=float(run.get("blend_s", "0.05")),
+    )
+
+
+def _command_values(protocol: Protocol, name: str, data: bytes) -> dict[str, float]:
+    values, _ = protocol.codec(name).unpacker(bytearray(data))
+    return {k: float(v) for k, v in values.items()}
+
+
+def replay_against_controller(
+    contents: LogContents, overrides: Mapping[str, object] | None = None
+) -> ReplayReport:
+    """Feed the log's drive frames to a fresh controller in lock-step; compare its commands."""
+    from hil.lockstep import make_controller, prepare
+
+    cfg = loop_config_from_log(contents, overrides)
+    setup = prepare(cfg)
+    protocol = setup.protocol
+    fd = setup.profile.fd
+    command_ids = _command_ids(protocol, fd)
+    queue: deque[can.Message] = deque()
+    new: dict[tuple[int, int], bytes] = {}
+
+    def on_send(msg: can.Message) -> None:
+        leg = command_ids.get(msg.arbitration_id)
+        if leg is not None:
+            new.setdefault((controller.cycle, leg), bytes(msg.data))
+        queue.append(msg)  # receive_own_messages: co-hosted units hear each other
+
+    controller = make_controller(setup, cfg)
+    controller.bus = bus = _LoopbackBus(on_send)
+    try:
+        logged, fed, ready = _feed(contents, controller, queue, setup, protocol)
+    finally:
+        bus.shutdown()
+    last = controller.cycle
+    if contents.error is not None:
+        last -= 1  # a cut log: its last cycle is incomplete, compare the ones before
+    return _report(cfg, last, protocol, fd, logged, new, fed, ready)
+
+
+def _feed(
+    contents: LogContents,
+    controller: Any,
+    queue: deque[can.Message],
+    setup: Any,
+    protocol: Protocol,
+) -> tuple[dict[tuple[int, int], bytes], int, bool]:
+    fd = setup.profile.fd
+    period = setup.period_s
+    drive_ids = drive_frame_ids(protocol)
+    sync_codec = protocol.codec(SYNC_FD if fd else SYNC)
+    sync_id = sync_codec.layout.frame_id
+    nmt_id = protocol.message(NMT).frame_id
+    command_ids = _command_ids(protocol, fd)
+
+    def drain() -> None:
+        while queue:
+            controller.handle(queue.popleft())
+
+    logged: dict[tuple[int, int], bytes] = {}
+    fed = 0
+    started = False
+    cycle = -1
+    ready = False
+    for _bus, msg in contents.frames:
+        fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame:
+            continue
+        if fid in drive_ids:
+            queue.append(msg)
+            fed += 1
+        elif fid == nmt_id and not started:
+            started = True
+            controller.start_network()
+        elif fid == sync_id:
+            drain()
+            if cycle >= 0:
+                controller.on_deadline()
+                drain()
+            elif started:
+                ready = controller.network_ready()
+            counter = int(sync_codec.unpacker(bytearray(msg.data))[0]["cycle_counter"])
+            previous = controller.cycle  # the 16-bit cycle counter wraps after 65536 cycles
+            cycle = counter if previous < 0 else previous + (counter - previous) % 65536
+            if cycle >= setup.cycles:
+                break
+            controller.send_sync(cycle)
+        elif fid in command_ids:
+            logged.setdefault((round(msg.timestamp / period), command_ids[fid]), bytes(msg.data))
+    drain()
+    if cycle >= 0:
+        controller.on_deadline()
+        drain()
+    return logged, fed, ready
+
+
+def _command_ids(protocol: Protocol, fd: bool) -> dict[int, int]:
+    return {
+        protocol.message((UNIT if fd else COMMAND).format(leg=leg)).frame_id: leg
+        for leg in protocol.legs
+    }
+
+
+def _report(
+    cfg: Any,
+    last_cycle: int,
+    protocol: Protocol,
+    fd: bool,
+    logged: dict[tuple[int, int], bytes],
+    new: dict[tuple[int, int], bytes],
+    fed: int,
+    ready: bool,
+) -> ReplayReport:
+    differences: list[Difference] = []
+    compared = 0
+    pattern = UNIT if fd else COMMAND
+    for key in sorted(set(logged) | set(new)):
+        k, leg = key
+        if k > last_cycle:
+            continue  # the log goes on beyond what was replayed (cut short)
+        name = pattern.format(leg=leg)
+        old_data, new_data = logged.get(key), new.get(key)
+        if old_data is not None and new_data is not None:
+            compared += 1
+            if old_data == new_data:
+                continue
+        differences.append(
+            Difference(
+                k,
+                leg,
+                name,
+                None if old_data is None else _command_values(protocol, name, old_data),
+                None if new_data is None else _command_values(protocol, name, new_data),
+            )
+        )
+    return ReplayReport(
+        cycles=last_cycle + 1,
+        compared=compared,
+        differences=differences,
+        frames_fed=fed,
+        network_ready=ready,
+        controller=cfg.controller,
+        controller_config=dict(cfg.controller_config),
+    )
+
+
+# --- export / import -------------------------------------------------------------------------
+def export_log(frames: Iterable[tuple[str, can.Message]], out: str | Path) -> int:
+    """Write raw frames with ``can.Logger`` (format from the suffix); returns the count."""
+    count = 0
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with can.Logger(str(out)) as logger:  # type: ignore[abstract]
+        for bus, msg in frames:
+            msg.channel = bus
+            logger.on_message_received(msg)
+            count += 1
+    return count
+
+
+def import_log(
+    source: str | Path,
+    out: str | Path,
+    *,
+    protocol: Protocol | None = None,
+    bus_name: str | None = None,
+) -> int:
+    """Read any ``can.LogReader`` format into an MCAP with raw and decoded channels (bus name:
+    ``bus_name``, else the frame's channel as the format gives it, else ``log``); returns the
+    number of frames."""
+    protocol = protocol or Protocol.load()
+    decoder = protocol.decoder()
+    units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
+    dbc_text = Path(protocol.source).read_text(encoding="utf-8")
+    count = 0
+    suffix = Path(source).suffix.lower()
+    infer_fd = suffix in FORMATS_WITHOUT_FD
+    # ASC stores times relative to a start given to the millisecond: absolute ones from it
+    options: dict[str, Any] = {"relative_timestamp": False} if suffix == ".asc" else {}
+    reader = can.LogReader(str(source), **options)  # before the output: an unknown format
+    with (
+        reader,
+        McapRecorder(
+            out,
+            metadata={"imported_from": str(source), "dbc_sha256": dbc_sha256(dbc_text)},
+            dbc_text=dbc_text,
+        ) as recorder,
+    ):
+        for msg in reader:
+            if infer_fd:
+                layout = None if msg.is_extended_id else protocol.by_id(msg.arbitration_id)
+                if layout is not None and len(msg.data) == layout.length:
+                    msg.is_fd, msg.bitrate_switch = layout.is_fd, layout.bitrate_switch
+            bus = bus_name or (str(msg.channel) if msg.channel is not None else DEFAULT_BUS)
+            recorder.record_frame(bus, msg)
+            result = decoder.decode(msg)
+            if isinstance(result, Decoded):
+                recorder.record_signals(
+                    f"/can/{bus}/{result.name}",
+                    msg.timestamp,
+                    {k: float(v) for k, v in result.values.items()},
+                    units.get(result.name),
+                )
+            count += 1
+    return count

@@ -1,0 +1,294 @@
+"""``hil replay``: against the controller (the firmware regression check), export/import to
+python-can formats, damaged logs, DBC version check (issue 6, first slice)."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import can
+import pytest
+from mcap.reader import make_reader
+
+from hil.cli import EXIT_OK, EXIT_PROBLEM, EXIT_USAGE, main
+from hil.lockstep import LoopConfig, run_lockstep
+from hil.protocol.codec import Protocol
+from hil.record import McapRecorder
+from hil.replay import (
+    DbcMismatchError,
+    LogContents,
+    check_dbc,
+    drive_frame_ids,
+    read_log,
+    replay_against_controller,
+)
+
+DATA = Path(__file__).parent / "data"
+COMMITTED_LOG = DATA / "demo-fafs-0.2s.mcap"  # hil demo --duration-s 0.2 (fafs, fd-1M-8M)
+K_R_0 = 50000.0  # fafs default K_r_hat(0)
+
+
+def flip_bit(value: float, bit: int) -> float:
+    (raw,) = struct.unpack("<Q", struct.pack("<d", value))
+    (flipped,) = struct.unpack("<d", struct.pack("<Q", raw ^ (1 << bit)))
+    return float(flipped)
+
+
+@pytest.fixture(scope="module")
+def demo_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--out", str(out), "--duration-s", "0.3", "--no-plots"]) == EXIT_OK
+    return out / "run.mcap"
+
+
+def frame_key(msg: can.Message) -> tuple[object, ...]:
+    return (
+        msg.arbitration_id,
+        msg.is_extended_id,
+        msg.is_fd,
+        msg.bitrate_switch,
+        msg.is_remote_frame,
+        msg.is_error_frame,
+        bytes(msg.data),
+    )
+
+
+# --- replay against the controller -----------------------------------------------------------
+def test_replay_unchanged_controller_has_no_difference(
+    demo_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["replay", str(demo_log), "--against-controller"]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "301 cycles" in out and "1806 command frames compared, 0 differences" in out
+
+
+def test_replay_catches_one_bit_change_of_a_gain(
+    demo_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # mantissa bit 32 of K_r_0: a relative change of 2**-20. (The last mantissa bit changes the
+    # force by ~1e-12 N, far below the DBC's 0.01 N resolution: no frame on the bus changes.)
+    changed = flip_bit(K_R_0, 32)
+    status = main(["replay", str(demo_log), "--against-controller", "--set", f"K_r_0={changed!r}"])
+    assert status == EXIT_PROBLEM
+    out = capsys.readouterr().out
+    assert "cycle 0 leg 1 UNIT_1: force_n: logged " in out
+    assert ", new " in out
+    line = next(x for x in out.splitlines() if x.startswith("replayed"))
+    assert "0 differences" not in line
+
+
+def test_replay_report_names_cycle_leg_and_values(demo_log: Path) -> None:
+    contents = read_log(demo_log)
+    report = replay_against_controller(contents, {"K_r_0": flip_bit(K_R_0, 32)})
+    assert report.compared == 6 * 301 and report.differences
+    first = report.differences[0]
+    assert (first.cycle, first.leg, first.message) == (0, 1, "UNIT_1")
+    assert first.logged is not None and first.new is not None
+    assert first.logged["force_n"] != first.new["force_n"]
+    assert abs(first.logged["force_n"] - first.new["force_n"]) < 1.0  # decoded, in N
+
+
+def test_committed_log_replays_against_the_current_controller(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The CI regression check: a controller change that alters any command frame fails here
+    (re-record tests/data/demo-fafs-0.2s.mcap with `hil demo --duration-s 0.2` if intended)."""
+    assert COMMITTED_LOG.stat().st_size < 400_000
+    assert main(["replay", str(COMMITTED_LOG), "--against-controller"]) == EXIT_OK
+    assert "1206 command frames compared, 0 differences" in capsys.readouterr().out
+
+
+def test_replay_classical_profile(tmp_path: Path) -> None:
+    path = tmp_path / "classical.mcap"
+    run_lockstep(LoopConfig(profile="classical-1M", duration_s=0.1, record_path=path))
+    contents = read_log(path)
+    report = replay_against_controller(contents)
+    assert report.cycles == 26 and report.compared == 6 * 26  # 250 Hz
+    assert report.differences == [] and report.network_ready
+    assert replay_against_controller(contents, {"K_eps": flip_bit(50000.0, 40)}).differences
+
+
+def test_drive_frames_are_chosen_by_dbc_senders() -> None:
+    protocol = Protocol.load()
+    names = {protocol.by_id(fid).name for fid in drive_frame_ids(protocol)}  # type: ignore[union-attr]
+    assert "FEEDBACK_FD_3" in names and "HEARTBEAT_6" in names and "FEEDBACK_1" in names
+    assert not names & {"SYNC", "SYNC_FD", "NMT", "UNIT_1", "COMMAND_1", "UNIT_HEARTBEAT_1"}
+
+
+# --- DBC version -----------------------------------------------------------------------------
+def rewrite(contents: LogContents, path: Path, run: dict[str, str]) -> Path:
+    """The log's frames and metadata, with another ``run`` record."""
+    with McapRecorder(path, metadata=run, dbc_text=contents.metadata["dbc"]["text"]) as rec:
+        for bus, msg in contents.frames:
+            rec.record_frame(bus, msg)
+    return path
+
+
+def test_log_of_another_dbc_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    contents = read_log(COMMITTED_LOG)
+    current = contents.run["dbc_sha256"]
+    other = "0" * 64
+    path = rewrite(contents, tmp_path / "other-dbc.mcap", {**contents.run, "dbc_sha256": other})
+    assert main(["replay", str(path), "--against-controller"]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert other in err and current in err and "--accept-dbc-mismatch" in err
+    status = main(["replay", str(path), "--against-controller", "--accept-dbc-mismatch"])
+    assert status == EXIT_OK
+    assert "warning" in capsys.readouterr().err
+    with pytest.raises(DbcMismatchError):
+        check_dbc(read_log(path), Protocol.load(), accept_mismatch=False)
+
+
+def test_dbc_hash_falls_back_to_the_dbc_text(tmp_path: Path) -> None:
+    contents = read_log(COMMITTED_LOG)
+    run = {k: v for k, v in contents.run.items() if k != "dbc_sha256"}  # an older log
+    path = rewrite(contents, tmp_path / "old.mcap", run)
+    assert check_dbc(read_log(path), Protocol.load(), accept_mismatch=False) is None
+
+
+# --- export / import -------------------------------------------------------------------------
+TIME_RESOLUTION_S = {".log": 1e-6, ".asc": 1e-6, ".blf": 1e-9, ".csv": 1e-6}  # blf: ns
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv"])
+def test_mcap_to_python_can_format_and_back_keeps_every_frame(
+    tmp_path: Path, suffix: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    original = read_log(COMMITTED_LOG)
+    exported = tmp_path / f"run{suffix}"
+    back = tmp_path / "back.mcap"
+    assert main(["replay", str(COMMITTED_LOG), "--export", str(exported)]) == EXIT_OK
+    assert main(["replay", str(exported), "--import", str(back)]) == EXIT_OK
+    assert f"imported {len(original.frames)} frames" in capsys.readouterr().out
+    again = read_log(back)
+    assert again.error is None and len(again.frames) == len(original.frames) == 2639
+    for (_, a), (_, b) in zip(original.frames, again.frames, strict=True):
+        assert frame_key(a) == frame_key(b)
+        assert abs(a.timestamp - b.timestamp) <= TIME_RESOLUTION_S[suffix]
+    # the imported log has the decoded channels too, and replays against the controller
+    with open(back, "rb") as f:
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}  # type: ignore[union-attr]
+    assert any(t.endswith("/UNIT_1") for t in topics)
+    assert any(t.endswith("/FEEDBACK_FD_6") for t in topics)
+
+
+def test_csv_carries_no_fd_flags_and_import_takes_them_from_the_dbc(tmp_path: Path) -> None:
+    """python-can's CSV has no FD/BRS columns: LogReader gives classical frames; our import
+    restores the flags of every frame whose identifier and length match the DBC."""
+    original = read_log(COMMITTED_LOG)
+    path = tmp_path / "run.csv"
+    assert main(["replay", str(COMMITTED_LOG), "--export", str(path)]) == EXIT_OK
+    raw = list(can.LogReader(str(path)))
+    assert any(m.is_fd for _, m in original.frames)
+    assert not any(m.is_fd or m.bitrate_switch for m in raw)
+    assert [bytes(m.data) for m in raw] == [bytes(m.data) for _, m in original.frames]
+
+
+def test_candump_log_from_a_rig_imports(tmp_path: Path) -> None:
+    """A `candump -L` line (an FD frame uses ##<flags>) imports and decodes."""
+    protocol = Protocol.load()
+    sync = protocol.encode_sync(3, fd=True)
+    classic = protocol.encode_sync(3, fd=False)
+    path = tmp_path / "rig.log"
+    path.write_text(
+        f"(1700000000.000100) can0 {sync.arbitration_id:03X}##1{bytes(sync.data).hex().upper()}\n"
+        f"(1700000000.000200) can0 {classic.arbitration_id:03X}#{bytes(classic.data).hex()}\n"
+    )
+    out = tmp_path / "rig.mcap"
+    assert main(["replay", str(path), "--import", str(out)]) == EXIT_OK
+    got = read_log(out)
+    assert [(b, m.arbitration_id, m.is_fd, m.bitrate_switch) for b, m in got.frames] == [
+        ("can0", sync.arbitration_id, True, True),
+        ("can0", classic.arbitration_id, False, False),
+    ]
+    assert got.frames[0][1].timestamp == pytest.approx(1700000000.0001, abs=1e-6)
+    with open(out, "rb") as f:
+        topics = {ch.topic for ch in make_reader(f).get_summary().channels.values()}  # type: ignore[union-attr]
+    assert {"/can/can0/SYNC_FD", "/can/can0/SYNC"} <= topics
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_wall_clock_timestamps_survive_export(tmp_path: Path, suffix: str) -> None:
+    """A rig log (epoch timestamps) through each format: ASC's start is to the millisecond."""
+    path = tmp_path / "rig.log"
+    path.write_text("(1700000000.000100) can0 1A0##30300\n(1700000000.001234) can0 080#00000000\n")
+    assert main(["replay", str(path), "--import", str(tmp_path / "a.mcap")]) == EXIT_OK
+    out = tmp_path / f"rig{suffix}"
+    assert main(["replay", str(tmp_path / "a.mcap"), "--export", str(out)]) == EXIT_OK
+    assert main(["replay", str(out), "--import", str(tmp_path / "b.mcap")]) == EXIT_OK
+    times = [m.timestamp for _, m in read_log(tmp_path / "b.mcap").frames]
+    start_resolution = 1e-3 if suffix == ".asc" else 1e-6
+    assert times[0] == pytest.approx(1700000000.0001, abs=start_resolution)
+    assert times[1] - times[0] == pytest.approx(0.001134, abs=1e-6)
+
+
+# --- damaged logs ----------------------------------------------------------------------------
+def chunk_offsets(path: Path) -> list[tuple[int, int]]:
+    """(start, length) of every chunk record of a complete log."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return sorted((c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes)
+
+
+@pytest.mark.parametrize("fraction", [0.0001, 0.1, 0.5, 0.75, 0.999])
+def test_truncated_log_is_read_as_far_as_readable(tmp_path: Path, fraction: float) -> None:
+    full = read_log(COMMITTED_LOG)
+    data = COMMITTED_LOG.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    size = int(len(data) * fraction)
+    cut.write_bytes(data[:size])
+    got = read_log(cut)
+    assert got.error is not None
+    assert got.error.size == size and got.error.offset <= size
+    assert got.error.frames == len(got.frames)
+    assert str(got.error).startswith(f"log unreadable after byte {got.error.offset} of {size}")
+    # the frames read are exactly the log's first frames: every chunk completed before the cut
+    assert [frame_key(m) for _, m in got.frames] == [
+        frame_key(m) for _, m in full.frames[: len(got.frames)]
+    ]
+    complete = [start for start, length in chunk_offsets(COMMITTED_LOG) if start + length <= size]
+    if complete:
+        assert got.error.offset >= complete[-1]  # at most the cut chunk (and its index) lost
+        assert len(got.frames) > 0
+    else:
+        assert got.frames == []  # cut in the header or the metadata (the DBC text is ~100 kB)
+    if fraction > 0.99:
+        assert len(got.frames) == len(full.frames)  # only the summary section is lost
+
+
+def test_truncated_log_replay_and_export_stop_with_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = COMMITTED_LOG.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    got = read_log(cut)
+    exported = tmp_path / "cut.log"
+    assert main(["replay", str(cut), "--export", str(exported)]) == EXIT_PROBLEM
+    err = capsys.readouterr().err
+    assert f"of {len(data) // 2}" in err and f"{len(got.frames)} frames read" in err
+    assert "unreadable after byte" in err
+    assert len(list(can.LogReader(str(exported)))) == len(got.frames)
+    # the complete cycles before the cut still match the controller
+    assert main(["replay", str(cut), "--against-controller"]) == EXIT_PROBLEM
+    captured = capsys.readouterr()
+    assert ", 0 differences" in captured.out and "unreadable after byte" in captured.err
+
+
+def test_corrupt_chunk_stops_the_reader(tmp_path: Path) -> None:
+    data = bytearray(COMMITTED_LOG.read_bytes())
+    chunks = chunk_offsets(COMMITTED_LOG)
+    start, length = chunks[len(chunks) // 2]
+    data[start + length - 40 : start + length - 24] = bytes(16)  # inside its compressed records
+    bad = tmp_path / "corrupt.mcap"
+    bad.write_bytes(bytes(data))
+    got = read_log(bad)
+    assert got.error is not None and chunks[0][0] < got.error.offset <= start
+    assert "CRC" in got.error.detail or "rror" in got.error.detail
+    assert 0 < len(got.frames) < len(read_log(COMMITTED_LOG).frames)
+
+
+def test_missing_log_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["replay", str(tmp_path / "none.mcap")]) == EXIT_USAGE
+    assert "cannot be read" in capsys.readouterr().err
