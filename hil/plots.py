@@ -101,9 +101,10 @@ def write_figures(runs: Mapping[str, RunLog], out_dir: Path) -> list[Path]:
         keys = list(run.gains)
         plt, fig, axes = _grid(f"Fig. 8: adaptive laws ({n})", 2, 2)
         for ax, key in zip(axes, keys[:4], strict=False):
-            ax.plot(run.t_s, run.gains[key])
+            ax.plot(run.t_s, run.gains[key], label=legs)
             ax.set_title(key)
             ax.grid(True, alpha=0.3)
+        axes[0].legend(fontsize=7, ncol=2)
         written.append(_save(plt, fig, out_dir / f"fig8_adaptive_laws_{n}.png"))
     for n in names:
         if runs[n].estimates is not None:
