@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec clean
+.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,9 @@ bench-loop: $(STAMP)
 
 bench-codec: $(STAMP)
 	$(BIN)/python -m benchmarks.codec_bench
+
+bench-record: $(STAMP)
+	$(BIN)/python -m benchmarks.record_bench
 
 bench-plant: $(STAMP)
 	$(BIN)/python -m benchmarks.plant_bench

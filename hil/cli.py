@@ -3,14 +3,18 @@
 Subcommands register themselves in :data:`_COMMANDS` (name -> (adder, runner)); a new one needs
 an ``_add_<name>(subparsers)`` that declares its options and a ``_run_<name>(args) -> int``.
 Exit status: 0 success, 1 the command ran and found a problem (e.g. a profile over the bus
-budget), 2 a usage or configuration error.
+budget), 2 a usage or configuration error; ``demo``, ``run`` and ``emulate`` stopped by SIGINT
+exit with 130 and by SIGTERM with 143 (128 + the signal number), after closing their MCAP
+recording cleanly (summary and index written).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from hil.errors import HilError
 from hil.protocol.busload import bus_load, format_report
@@ -21,6 +25,10 @@ from plant_emulator.errors import PlantError
 EXIT_OK = 0
 EXIT_PROBLEM = 1
 EXIT_USAGE = 2
+EXIT_SIGINT = 128 + signal.SIGINT
+EXIT_SIGTERM = 128 + signal.SIGTERM
+SIGNAL_HANDLED = ("demo", "run", "emulate")
+"""Commands that run a loop: SIGINT/SIGTERM unwind them, so their recorder closes the file."""
 
 
 def _positive_float(text: str) -> float:
@@ -250,6 +258,15 @@ def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     parser.add_argument("--realtime", action="store_true", help="fixed-rate wall-clock loop")
     _add_process_arguments(parser)
+    _add_record_argument(parser)
+
+
+def _add_record_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="record every frame received and sent (raw and decoded) and the run metadata",
+    )
 
 
 def _print_stats(stats: object, path: str | None) -> None:
@@ -262,11 +279,20 @@ def _print_stats(stats: object, path: str | None) -> None:
         write_stats(path, [stats])  # type: ignore[list-item]
 
 
+def _recording_config(args: argparse.Namespace) -> object:
+    from pathlib import Path
+
+    cfg = _loop_config(args)
+    if args.record:
+        cfg.record_path = Path(args.record)  # type: ignore[attr-defined]
+    return cfg
+
+
 def _run_run(args: argparse.Namespace) -> int:
     from hil.processes import run_controller
 
     stats = run_controller(
-        _loop_config(args),  # type: ignore[arg-type]
+        _recording_config(args),  # type: ignore[arg-type]
         legs=args.legs,
         sync_master=args.sync_master,
         timeout_s=args.timeout_s,
@@ -288,12 +314,13 @@ def _add_emulate(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
     )
     _add_loop_arguments(parser)
     _add_process_arguments(parser)
+    _add_record_argument(parser)
 
 
 def _run_emulate(args: argparse.Namespace) -> int:
     from hil.processes import serve_emulator
 
-    stats = serve_emulator(_loop_config(args), timeout_s=args.timeout_s)  # type: ignore[arg-type]
+    stats = serve_emulator(_recording_config(args), timeout_s=args.timeout_s)  # type: ignore[arg-type]
     _print_stats(stats, args.stats_out)
     return EXIT_OK
 
@@ -375,13 +402,15 @@ def _run_compare(args: argparse.Namespace) -> int:
 def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
         "replay",
-        help="read a recorded run: against the controller, export, import",
+        help="read a recorded run: against the controller, onto a bus, export, import",
         description=(
             "Read an MCAP log of a run (hil demo's run.mcap). --against-controller: feed the "
             "logged drive frames to a fresh controller in lock-step and report every command "
             "frame that differs from the logged one (exit status 1 on any difference). "
             "--export OUT.{log,asc,blf,csv}: write the raw frames with python-can. "
             "--import OUT.mcap: read LOG in any python-can format into an MCAP log. "
+            "--onto-bus: send the logged frames on a bus with their logged timing, scaled by "
+            "--speed or as fast as possible, optionally only some senders or messages. "
             "A damaged log is processed as far as readable, then exit status 1."
         ),
     )
@@ -418,6 +447,57 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     parser.add_argument(
         "--import", dest="import_to", metavar="OUT.mcap", help="convert a python-can log to MCAP"
     )
+    onto = parser.add_argument_group("onto a bus")
+    onto.add_argument(
+        "--onto-bus",
+        action="store_true",
+        help="send the logged frames on --interface/--channel with their logged timing",
+    )
+    onto.add_argument("--interface", default="virtual", help="python-can interface")
+    onto.add_argument("--channel", default=None, help="python-can channel (needed: e.g. vcan0)")
+    timing = onto.add_mutually_exclusive_group()
+    timing.add_argument(
+        "--speed",
+        type=_positive_float,
+        default=1.0,
+        metavar="X",
+        help="time scale: 2 replays twice as fast (default 1: the original timing)",
+    )
+    timing.add_argument(
+        "--as-fast-as-possible", action="store_true", help="no waiting between frames"
+    )
+    onto.add_argument(
+        "--only-senders",
+        metavar="NODE,...",
+        help="only the messages of these DBC senders (e.g. DRIVE_1,DRIVE_2)",
+    )
+    onto.add_argument(
+        "--only-messages", metavar="NAME,...", help="only these DBC messages (e.g. SYNC_FD)"
+    )
+
+
+def _names(text: str | None) -> list[str] | None:
+    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
+
+
+def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
+    from hil.lockstep import BusConfig
+    from hil.replay import replay_onto_bus, select_frames
+
+    if args.channel is None:
+        raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
+    chosen = select_frames(
+        frames,
+        Protocol.load(),
+        senders=_names(args.only_senders),
+        messages=_names(args.only_messages),
+    )
+    fd = any(msg.is_fd for _, msg in chosen)
+    speed = None if args.as_fast_as_possible else args.speed
+    with BusConfig(args.interface, args.channel).open(fd=fd) as bus:
+        sent = replay_onto_bus(chosen, bus, speed=speed)
+    timing = "as fast as possible" if speed is None else f"at speed {speed:g}"
+    print(f"sent {sent} of {len(frames)} frames onto {args.interface} {args.channel} {timing}")
 
 
 def _run_replay(args: argparse.Namespace) -> int:
@@ -439,6 +519,8 @@ def _run_replay(args: argparse.Namespace) -> int:
     if args.export:
         count = export_log(contents.frames, args.export)
         print(f"exported {count} frames to {args.export}")
+    if args.onto_bus:
+        _replay_onto_bus(args, contents.frames)
     if args.against_controller:
         protocol = Protocol.load()
         warning = check_dbc(contents, protocol, accept_mismatch=args.accept_dbc_mismatch)
@@ -484,15 +566,50 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+class Terminated(SystemExit):
+    """SIGTERM, raised in the main thread so that ``finally:`` blocks (the recorder) run."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise Terminated(EXIT_SIGTERM)
+
+
+def _on_sigint(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _install_signal_handlers() -> dict[int, object]:
+    """SIGINT -> KeyboardInterrupt, SIGTERM -> :class:`Terminated`; returns the old handlers
+    (installed only from the main thread, where Python delivers signals)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    old: dict[int, object] = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, _on_sigint)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    return old
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hil``; returns the exit status."""
     args = _parse_args(argv)
     _, run = _COMMANDS[args.command]
+    old = _install_signal_handlers() if args.command in SIGNAL_HANDLED else {}
     try:
         return run(args)
     except (HilError, PlantError) as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"hil {args.command}: interrupted (SIGINT)", file=sys.stderr)
+        return EXIT_SIGINT
+    except Terminated:
+        print(f"hil {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_SIGTERM
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ from hil.protocol.busload import check_budget
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
 from hil.protocol.profiles import Profile, load_profile
 from hil.protocol.schedule import heartbeat_due
-from hil.record import McapRecorder
+from hil.record import McapRecorder, record_truth
 from hil.runlog import RunLog
 from hil.trajectory import JointTable, JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
@@ -183,6 +183,35 @@ class RecorderTap:
                 {k: float(v) for k, v in result.values.items()},
                 self._units.get(result.name),
             )
+
+
+def run_metadata(
+    cfg: LoopConfig,
+    profile: Profile,
+    params_source: str,
+    dbc_text: str,
+    *,
+    mode: str,
+    **extra: str,
+) -> dict[str, str]:
+    """The ``run`` metadata of a recording (what ``hil replay`` rebuilds the run from)."""
+    return {
+        "controller": cfg.controller,
+        "controller_config": repr(dict(cfg.controller_config)),
+        "profile": profile.name,
+        "profile_arg": str(cfg.profile),
+        "rate_hz": str(profile.rate_hz),
+        "duration_s": str(cfg.duration_s),
+        "params": params_source,
+        "interface": cfg.bus.interface,
+        "mode": mode,
+        # for `hil replay --against-controller` (hil/replay.py)
+        "dbc_sha256": hashlib.sha256(dbc_text.encode("utf-8")).hexdigest(),
+        "params_path": "" if cfg.params_path is None else str(cfg.params_path),
+        "blend_s": repr(cfg.blend_s),
+        "trajectory": "paper" if cfg.trajectory is None else "custom",
+        **extra,
+    }
 
 
 def build_trajectory(cfg: LoopConfig) -> WorkspaceTrajectory:
@@ -376,12 +405,7 @@ def run_lockstep(
         if cycle < n:
             pose[cycle] = p
             if recorder is not None:
-                recorder.record_signals(
-                    "/emulator/truth",
-                    t_s,
-                    dict(zip(("X", "Y", "Z", "alpha", "beta", "gamma"), p.tolist(), strict=True)),
-                    {"X": "m", "Y": "m", "Z": "m", "alpha": "rad", "beta": "rad", "gamma": "rad"},
-                )
+                record_truth(recorder, t_s, p)
 
     def on_command(cycle: int, leg: int, f: float, unit: LegUnit) -> None:
         if cycle < n:
@@ -399,22 +423,7 @@ def run_lockstep(
         dbc_text = Path(protocol.source).read_text(encoding="utf-8")
         recorder = McapRecorder(
             cfg.record_path,
-            metadata={
-                "controller": cfg.controller,
-                "controller_config": repr(dict(cfg.controller_config)),
-                "profile": profile.name,
-                "profile_arg": str(cfg.profile),
-                "rate_hz": str(profile.rate_hz),
-                "duration_s": str(cfg.duration_s),
-                "params": params.source,
-                "interface": cfg.bus.interface,
-                "mode": "lock-step",
-                # for `hil replay --against-controller` (hil/replay.py)
-                "dbc_sha256": hashlib.sha256(dbc_text.encode("utf-8")).hexdigest(),
-                "params_path": "" if cfg.params_path is None else str(cfg.params_path),
-                "blend_s": repr(cfg.blend_s),
-                "trajectory": "paper" if cfg.trajectory is None else "custom",
-            },
+            metadata=run_metadata(cfg, profile, params.source, dbc_text, mode="lock-step"),
             dbc_text=dbc_text,
         )
     buses: list[can.BusABC] = []

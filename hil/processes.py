@@ -32,7 +32,16 @@ import can
 
 from hil.controller_node import ControllerNode
 from hil.errors import HilError
-from hil.lockstep import LoopConfig, make_controller, make_driven_plant, make_emulator, prepare
+from hil.lockstep import (
+    LoopConfig,
+    RunSetup,
+    make_controller,
+    make_driven_plant,
+    make_emulator,
+    prepare,
+    run_metadata,
+)
+from hil.record import FrameRecorder, McapRecorder, record_truth
 from hil.transmit import GuardedBus
 
 
@@ -57,22 +66,59 @@ def _recv(bus: can.BusABC | GuardedBus, timeout_s: float, what: str) -> can.Mess
     return msg
 
 
+def open_recorder(cfg: LoopConfig, setup: RunSetup, role: str, **extra: str) -> McapRecorder | None:
+    """The recorder of a participant process (``cfg.record_path``; None: no recording), with
+    the same ``run`` metadata as a lock-step run's plus ``role``. Prints a ready line."""
+    if cfg.record_path is None:
+        return None
+    dbc_text = Path(setup.protocol.source).read_text(encoding="utf-8")
+    params_source = str(setup.params.source)
+    metadata = run_metadata(cfg, setup.profile, params_source, dbc_text, mode=role, **extra)
+    recorder = McapRecorder(cfg.record_path, metadata=metadata, dbc_text=dbc_text)
+    print(f"recording to {cfg.record_path}", flush=True)
+    return recorder
+
+
+def _close(recorder: McapRecorder | None, tap: FrameRecorder | None, stats: ProcessStats) -> None:
+    if recorder is not None:
+        recorder.close()
+        if tap is not None:
+            stats.extra["recording"] = {"path": str(recorder.path), **tap.stats()}
+
+
 def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
-    """The six drives: answer every SYNC until the run's last cycle has been answered."""
+    """The six drives: answer every SYNC until the run's last cycle has been answered.
+
+    With ``cfg.record_path`` every frame the emulator receives and sends is recorded, with the
+    plant's ground-truth pose (``/emulator/truth``) and the run metadata."""
     setup = prepare(cfg)
     driven = make_driven_plant(setup, cfg)
     warm_up = make_driven_plant(setup, cfg)  # load the compiled kernel before the first SYNC
     warm_up.advance(setup.period_s)
-    node = make_emulator(setup, driven)
     stats = ProcessStats("emulator")
-    with cfg.bus.open(fd=setup.profile.fd, can_filters=node.can_filters()) as raw:
-        bus = GuardedBus(raw, "retry")
-        node.bus = bus  # type: ignore[assignment]
-        while node.cycle < setup.cycles - 1:
-            node.handle(_recv(bus, timeout_s, "emulator waiting for SYNC or commands"))
-            stats.frames_handled += 1
+    recorder = open_recorder(cfg, setup, "emulate (lock-step, SYNC-driven)")
+    tap: FrameRecorder | None = None
+    try:
+        on_truth = None
+        if recorder is not None:
+            rec = recorder
+
+            def on_truth(cycle: int, t_s: float, pose: Any, _force: Any) -> None:
+                record_truth(rec, t_s, pose)
+
+        node = make_emulator(setup, driven, on_truth=on_truth)
+        with cfg.bus.open(fd=setup.profile.fd, can_filters=node.can_filters()) as raw:
+            if recorder is not None:
+                tap = FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
+            bus = GuardedBus(raw, "retry", tap=tap)
+            node.bus = bus  # type: ignore[assignment]
+            while node.cycle < setup.cycles - 1:
+                node.handle(_recv(bus, timeout_s, "emulator waiting for SYNC or commands"))
+                stats.frames_handled += 1
+    finally:
+        _close(recorder, tap, stats)
     stats.cycles = node.cycle + 1
-    stats.extra = {
+    stats.extra |= {
         "missing_commands": dict(node.missing_commands),
         "rejected": len(node.rejected),
         "rejections": {r.value: c for r, c in node.decoder.rejections.items()},
@@ -111,15 +157,41 @@ def run_controller(
     timeout_s: float = 10.0,
     realtime: bool = False,
 ) -> ProcessStats:
-    """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC."""
+    """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC.
+
+    With ``cfg.record_path`` every frame the process receives (its own come back too:
+    ``receive_own_messages``) and every frame it sends is recorded, with the run metadata."""
     setup = prepare(cfg)
     node = make_controller(setup, cfg, legs=legs, sync_master=sync_master)
     stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
+    mode = "realtime" if realtime else "lock-step"
+    recorder = open_recorder(
+        cfg, setup, f"run ({mode}{', SYNC master' if sync_master else ''})", legs=repr(list(legs))
+    )
+    tap = None if recorder is None else FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
+    try:
+        _run_controller_loop(cfg, setup, node, stats, tap, legs, sync_master, timeout_s, realtime)
+    finally:
+        _close(recorder, tap, stats)
+    return stats
+
+
+def _run_controller_loop(
+    cfg: LoopConfig,
+    setup: RunSetup,
+    node: ControllerNode,
+    stats: ProcessStats,
+    tap: FrameRecorder | None,
+    legs: Sequence[int],
+    sync_master: bool,
+    timeout_s: float,
+    realtime: bool,
+) -> None:
     n = setup.cycles
     with cfg.bus.open(
         fd=setup.profile.fd, can_filters=node.can_filters(), receive_own_messages=True
     ) as raw:
-        bus = GuardedBus(raw, "drop" if realtime else "retry")
+        bus = GuardedBus(raw, "drop" if realtime else "retry", tap=tap)
         node.bus = bus  # type: ignore[assignment]
         if sync_master and realtime:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
@@ -161,7 +233,6 @@ def run_controller(
             "transmit": bus.stats(),
         }
     )
-    return stats
 
 
 def _percentiles_us(values: list[float]) -> dict[str, float]:

@@ -14,6 +14,7 @@ small (``chunk_size``), so a crash loses at most the last chunk; :meth:`close` i
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
@@ -23,6 +24,7 @@ import can
 from mcap.writer import CompressionType, Writer
 
 from hil import __version__
+from hil.protocol.codec import Decoded, Protocol
 
 FRAME_SCHEMA: dict[str, Any] = {
     "type": "object",
@@ -38,6 +40,10 @@ FRAME_SCHEMA: dict[str, Any] = {
         "dlc": {"type": "integer"},
         "data": {"type": "string", "description": "payload, hex"},
         "cycle": {"type": "integer", "description": "control cycle (SYNC counter) or -1"},
+        "dir": {
+            "type": "string",
+            "description": "rx: received, tx: sent by the recording process; absent: a tap",
+        },
     },
 }
 
@@ -45,10 +51,12 @@ DEFAULT_CHUNK_SIZE = 16 * 1024
 """Bytes per chunk: at the FD profile's 1 kHz about 0.1 s of traffic, the most a crash loses."""
 
 
-def frame_record(msg: can.Message, cycle: int = -1) -> dict[str, Any]:
-    """The JSON record of one raw frame."""
+def frame_record(
+    msg: can.Message, cycle: int = -1, *, timestamp: float | None = None
+) -> dict[str, Any]:
+    """The JSON record of one raw frame (``timestamp``: instead of the frame's own)."""
     return {
-        "timestamp": msg.timestamp,
+        "timestamp": msg.timestamp if timestamp is None else timestamp,
         "id": msg.arbitration_id,
         "extended": msg.is_extended_id,
         "fd": msg.is_fd,
@@ -120,9 +128,20 @@ class McapRecorder:
         self.messages_recorded += 1
 
     # --- convenience -------------------------------------------------------------------------
-    def record_frame(self, bus_name: str, msg: can.Message, cycle: int = -1) -> None:
+    def record_frame(
+        self,
+        bus_name: str,
+        msg: can.Message,
+        cycle: int = -1,
+        *,
+        timestamp: float | None = None,
+        direction: str | None = None,
+    ) -> None:
         cid = self.channel(f"/can/{bus_name}/frames", FRAME_SCHEMA)
-        self.write(cid, msg.timestamp, frame_record(msg, cycle))
+        record = frame_record(msg, cycle, timestamp=timestamp)
+        if direction is not None:
+            record["dir"] = direction
+        self.write(cid, record["timestamp"], record)
         self.frames_recorded[bus_name] = self.frames_recorded.get(bus_name, 0) + 1
 
     def record_signals(
@@ -157,3 +176,56 @@ class McapRecorder:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+TRUTH_UNITS = {"X": "m", "Y": "m", "Z": "m", "alpha": "rad", "beta": "rad", "gamma": "rad"}
+
+
+def record_truth(recorder: McapRecorder, t_s: float, pose: Any) -> None:
+    """The emulator's ground-truth pose on ``/emulator/truth``."""
+    recorder.record_signals(
+        "/emulator/truth", t_s, dict(zip(TRUTH_UNITS, pose.tolist(), strict=True)), TRUTH_UNITS
+    )
+
+
+class FrameRecorder:
+    """What a participant process records of its own bus: every frame it receives (``rx``)
+    and every frame it sends (``tx``), raw on ``/can/<bus>/frames`` and decoded per message
+    on ``/can/<bus>/<MESSAGE>``. Attached to :class:`hil.transmit.GuardedBus` as its ``tap``.
+
+    A received frame keeps its bus timestamp; a sent frame is stamped with the wall time
+    (``time.time()``) right after the bus accepted it (a frame the drop policy dropped was
+    not sent and is not recorded). ``received + sent == recorded`` (the frame counters)."""
+
+    def __init__(self, recorder: McapRecorder, protocol: Protocol, bus_name: str) -> None:
+        self.recorder = recorder
+        self.bus_name = bus_name
+        self.decoder = protocol.decoder()
+        self.received = 0
+        self.sent = 0
+        self._units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
+
+    def __call__(self, msg: can.Message, direction: str) -> None:
+        if direction == "tx":
+            self.sent += 1
+            stamp = time.time()
+        else:
+            self.received += 1
+            stamp = msg.timestamp
+        self.recorder.record_frame(self.bus_name, msg, timestamp=stamp, direction=direction)
+        result = self.decoder.decode(msg)
+        if isinstance(result, Decoded):
+            self.recorder.record_signals(
+                f"/can/{self.bus_name}/{result.name}",
+                stamp,
+                {k: float(v) for k, v in result.values.items()},
+                self._units.get(result.name),
+            )
+
+    def stats(self) -> dict[str, int]:
+        return {
+            "frames_received": self.received,
+            "frames_sent": self.sent,
+            "frames_recorded": self.recorder.frames_recorded.get(self.bus_name, 0),
+            "messages_recorded": self.recorder.messages_recorded,
+        }

@@ -21,6 +21,7 @@ from __future__ import annotations
 import errno
 import time
 from collections import Counter
+from collections.abc import Callable
 from typing import Any, Literal
 
 import can
@@ -28,6 +29,8 @@ import can
 from hil.errors import HilError
 
 Policy = Literal["retry", "drop"]
+Tap = Callable[[can.Message, str], None]
+"""Called with every frame received (``"rx"``) and every frame sent (``"tx"``)."""
 
 
 class TransmitError(HilError):
@@ -49,6 +52,7 @@ class GuardedBus:
         *,
         retries: int = 200,
         backoff_s: float = 0.001,
+        tap: Tap | None = None,
     ) -> None:
         if policy not in ("retry", "drop"):
             raise TransmitError(f"transmit policy {policy!r}: must be 'retry' or 'drop'")
@@ -59,6 +63,13 @@ class GuardedBus:
         self.sent = 0
         self.retried = 0
         self.dropped: Counter[int] = Counter()
+        self.tap = tap  # e.g. hil.record.FrameRecorder: sees every frame sent and received
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self.bus.recv(timeout)
+        if msg is not None and self.tap is not None:
+            self.tap(msg, "rx")
+        return msg
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         attempt = 0
@@ -66,6 +77,8 @@ class GuardedBus:
             try:
                 self.bus.send(msg, timeout)
                 self.sent += 1
+                if self.tap is not None:
+                    self.tap(msg, "tx")
                 return
             except can.CanOperationError as exc:
                 if not _queue_full(exc):
@@ -92,5 +105,5 @@ class GuardedBus:
             "dropped": {f"0x{k:03X}": v for k, v in sorted(self.dropped.items())},
         }
 
-    def __getattr__(self, name: str) -> Any:  # recv, shutdown, channel_info, ...
+    def __getattr__(self, name: str) -> Any:  # shutdown, channel_info, ...
         return getattr(self.bus, name)

@@ -125,8 +125,13 @@ def test_realtime_master_statistics_are_consistent() -> None:
     rt = stats.extra["realtime"]
     assert rt["cycles_run"] + rt["cycles_skipped"] == cycles
     assert rt["policy"].startswith("skip")
-    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"] < 1e6 / rate
-    # absolute deadlines: lateness below a period bounds the drift over the run
-    assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
     assert set(rt["legs"]) == {1, 2, 3, 4, 5, 6}
     assert stats.extra["transmit"]["policy"] == "drop"
+    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"]
+    if rt["last_sync_late_us"] >= 1e6 / rate:
+        # the final SYNC is always sent, even when an overrun hits it: counted
+        assert rt["overruns"] > 0
+        return
+    assert rt["sync_lateness_us"]["max"] < 1e6 / rate
+    # absolute deadlines: lateness below a period bounds the drift over the run
+    assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)

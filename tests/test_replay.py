@@ -292,3 +292,83 @@ def test_corrupt_chunk_stops_the_reader(tmp_path: Path) -> None:
 def test_missing_log_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["replay", str(tmp_path / "none.mcap")]) == EXIT_USAGE
     assert "cannot be read" in capsys.readouterr().err
+
+
+# --- onto a bus ------------------------------------------------------------------------------
+def _onto_bus(log: Path, *extra: str) -> list[can.Message]:
+    import uuid
+
+    channel = f"replay-{uuid.uuid4().hex}"
+    with can.Bus(interface="virtual", channel=channel, fd=True) as rx:
+        status = main(
+            ["replay", str(log), "--onto-bus", "--interface", "virtual", "--channel", channel,
+             "--as-fast-as-possible", *extra]
+        )  # fmt: skip
+        assert status == EXIT_OK
+        received = []
+        while (msg := rx.recv(timeout=0)) is not None:
+            received.append(msg)
+    return received
+
+
+def test_replay_onto_bus_sends_every_frame_in_order(
+    demo_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    logged = [m for _, m in read_log(demo_log).frames]
+    received = _onto_bus(demo_log)
+    assert [frame_key(m) for m in received] == [frame_key(m) for m in logged]
+    assert f"sent {len(logged)} of {len(logged)} frames" in capsys.readouterr().out
+
+
+def test_replay_onto_bus_only_some_senders_or_messages(demo_log: Path) -> None:
+    protocol = Protocol.load()
+    logged = [m for _, m in read_log(demo_log).frames]
+    drives = ",".join(f"DRIVE_{i}" for i in range(1, 7))
+    received = _onto_bus(demo_log, "--only-senders", drives)
+    ids = drive_frame_ids(protocol)
+    assert [frame_key(m) for m in received] == [
+        frame_key(m) for m in logged if m.arbitration_id in ids
+    ]
+    assert received
+    sync_fd = protocol.message("SYNC_FD").frame_id
+    syncs = _onto_bus(demo_log, "--only-messages", "SYNC_FD,FEEDBACK_FD_1")
+    fb1 = protocol.message("FEEDBACK_FD_1").frame_id
+    assert [frame_key(m) for m in syncs] == [
+        frame_key(m) for m in logged if m.arbitration_id in (sync_fd, fb1)
+    ]
+    both = _onto_bus(
+        demo_log, "--only-senders", "DRIVE_1", "--only-messages", "SYNC_FD,FEEDBACK_FD_1"
+    )
+    assert {m.arbitration_id for m in both} == {fb1}
+
+
+def test_replay_onto_bus_refuses_unknown_names_and_a_missing_channel(
+    demo_log: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["replay", str(demo_log), "--onto-bus", "--channel", "x",
+                 "--only-senders", "DRIVE_9"]) == EXIT_USAGE  # fmt: skip
+    assert "no DBC node DRIVE_9" in capsys.readouterr().err
+    assert main(["replay", str(demo_log), "--onto-bus"]) == EXIT_USAGE
+    assert "--channel" in capsys.readouterr().err
+
+
+def test_replay_onto_bus_keeps_the_logged_timing_scaled() -> None:
+    """The schedule, with a fake clock (no wall time): frame i waits until (t_i - t_0)/speed."""
+    from hil.replay import replay_onto_bus
+
+    frames = [("b", can.Message(timestamp=10.0 + 0.5 * i, arbitration_id=i)) for i in range(4)]
+    now = [0.0]
+    sent_at: list[float] = []
+
+    class Bus:
+        def send(self, msg: can.Message) -> None:
+            sent_at.append(now[0])
+
+    def sleep(dt: float) -> None:
+        now[0] += dt
+
+    n = replay_onto_bus(frames, Bus(), speed=2.0, clock=lambda: now[0], sleep=sleep)  # type: ignore[arg-type]
+    assert n == 4 and sent_at == [0.0, 0.25, 0.5, 0.75]
+    sent_at.clear()
+    replay_onto_bus(frames, Bus(), speed=None, clock=lambda: now[0], sleep=sleep)  # type: ignore[arg-type]
+    assert sent_at == [now[0]] * 4

@@ -186,8 +186,12 @@ def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> Non
     assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
     # absolute deadlines: the SYNCs are late by less than one period (else they would have
     # been skipped) and the loop ends on its schedule, with no accumulated drift
-    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"] < period_us
-    assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
+    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"]
+    if rt["last_sync_late_us"] >= period_us:
+        assert rt["overruns"] > 0  # the final SYNC is always sent, even when late: counted
+    else:
+        assert rt["sync_lateness_us"]["max"] < period_us
+        assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
     for leg in rt["legs"].values():
         assert leg["cycles_missed"] >= 0 and leg["feedback_missing"] >= 0
     print("realtime statistics:", rt)

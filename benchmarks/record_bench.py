@@ -1,0 +1,82 @@
+"""Recording and replay-decode benchmark (issue 6).
+
+Run: ``python -m benchmarks.record_bench`` (``make bench-record``). Prints figures, asserts
+nothing.
+
+* **Recording**: the frames of a lock-step run of the default FD profile (``fd-1M-8M``, 1 kHz),
+  recorded as a participant records them (:class:`hil.record.FrameRecorder`: the raw frame on
+  ``/can/<bus>/frames`` and every signal decoded on ``/can/<bus>/<MESSAGE>``, zstd chunks of
+  16 kB), into a file in a temporary directory. Figure: frames per second, best of REPEATS.
+* **Replay-decode**: :func:`hil.replay.read_log` of that file (the streaming reader, CRCs
+  checked, every raw frame rebuilt) and the DBC decode of every frame. Frames per second.
+* Against the FD profile's frame rate at 1 kHz: per cycle SYNC_FD, 6 FEEDBACK_FD and 6 UNIT
+  (13 frames), plus the six drives' heartbeats at 10 Hz: 13,060 frames/s. Target: recording
+  at least 3x that.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from hil.lockstep import LoopConfig, run_lockstep
+from hil.protocol.codec import Protocol
+from hil.protocol.profiles import load_profile
+from hil.record import FrameRecorder, McapRecorder
+from hil.replay import read_log
+
+DURATION_S = 2.0
+REPEATS = 3
+FRAMES_PER_CYCLE = 13  # SYNC_FD + 6 FEEDBACK_FD + 6 UNIT
+HEARTBEATS_PER_S = 6 * 10  # six drives at 10 Hz
+TARGET_RATIO = 3.0
+
+
+def main() -> None:
+    protocol = Protocol.load()
+    profile = load_profile("fd-1M-8M")
+    fd_rate = FRAMES_PER_CYCLE * profile.rate_hz + HEARTBEATS_PER_S
+    with tempfile.TemporaryDirectory() as tmp:
+        source = Path(tmp) / "source.mcap"
+        run_lockstep(LoopConfig(duration_s=DURATION_S, record_path=source))
+        frames = read_log(source).frames
+        n = len(frames)
+        print(f"frames: {n} of a {DURATION_S:g} s lock-step run ({profile.name}, "
+              f"{profile.rate_hz:g} Hz)")  # fmt: skip
+
+        record_s = []
+        for i in range(REPEATS):
+            out = Path(tmp) / f"rec{i}.mcap"
+            t0 = time.perf_counter()
+            with McapRecorder(out, dbc_text=Path(protocol.source).read_text()) as recorder:
+                tap = FrameRecorder(recorder, protocol, "bench")
+                for _, msg in frames:
+                    tap(msg, "rx")
+            record_s.append(time.perf_counter() - t0)
+            recorded = recorder.frames_recorded.get("bench", 0)
+        size = out.stat().st_size
+
+        decode_s = []
+        for _ in range(REPEATS):
+            decoder = protocol.decoder()
+            t0 = time.perf_counter()
+            contents = read_log(out)
+            for _, msg in contents.frames:
+                decoder.decode(msg)
+            decode_s.append(time.perf_counter() - t0)
+
+    rec_rate = n / min(record_s)
+    dec_rate = n / min(decode_s)
+    print(f"recording (raw + all signals decoded, zstd):  {rec_rate:>10,.0f} frames/s "
+          f"({size / n:.0f} bytes/frame in the file)")  # fmt: skip
+    print(f"frames recorded: {recorded} of {n}; read back: {len(contents.frames)}")
+    print(f"replay-decode (streaming read + DBC decode):  {dec_rate:>10,.0f} frames/s")
+    print(f"FD profile at {profile.rate_hz:g} Hz:  {fd_rate:>10,.0f} frames/s "
+          f"({FRAMES_PER_CYCLE} per cycle + {HEARTBEATS_PER_S} heartbeats/s)")  # fmt: skip
+    print(f"recording / FD frame rate: {rec_rate / fd_rate:.1f}x (target >= {TARGET_RATIO:g}x); "
+          f"replay-decode / FD frame rate: {dec_rate / fd_rate:.1f}x")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
