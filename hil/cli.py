@@ -352,6 +352,9 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         "--beyond", action="store_true", help="also the beyond-paper scenarios (DIR/beyond)"
     )
     parser.add_argument(
+        "--record", action="store_true", help="write each run's MCAP log to DIR/logs/<run>.mcap"
+    )
+    parser.add_argument(
         "--jobs", type=int, default=None, metavar="N", help="worker processes (default: CPUs)"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
@@ -393,6 +396,7 @@ def _run_compare(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         jobs=args.jobs if args.jobs is not None else default_jobs(),
         progress=lambda line: print(f"  ran {line}", flush=True),
+        record=args.record,
     )
     print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
     print(f"wrote {len(result.files)} files to {args.out}; wall time {result.wall_s:.1f} s")

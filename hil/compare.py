@@ -213,8 +213,12 @@ def run_compare(
     plots: bool = True,
     jobs: int = 1,
     progress: Callable[[str], None] | None = None,
+    record: bool = False,
 ) -> CompareResult:
-    """Run the comparison (and the beyond-paper scenarios); write every file; return them."""
+    """Run the comparison (and the beyond-paper scenarios); write every file; return them.
+
+    With ``record`` every run also writes its MCAP log to ``DIR/logs/<run>.mcap``.
+    """
     t0 = time.perf_counter()
     known = set(controller_names())
     for name in controllers:
@@ -250,6 +254,12 @@ def run_compare(
                 )
                 prepare(cfg)  # refuse a rate over the bus budget before running anything
                 jobs_list.append((f"rate/{name}@{rate:g}Hz", cfg))
+    if record:
+        logs = out_dir / "logs"
+        jobs_list = [
+            (key, dataclasses.replace(cfg, record_path=logs / (key.replace("/", "-") + ".mcap")))
+            for key, cfg in jobs_list
+        ]
     # the slow ones (A-S: six replicas of a model-based law) first, for the worker pool
     jobs_list.sort(key=lambda kv: kv[1].controller != "as")
     done = run_all(jobs_list, _workers(base, jobs), progress)

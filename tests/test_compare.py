@@ -27,7 +27,9 @@ from plant_emulator.params import PlatformParams
 @pytest.fixture(scope="module")
 def compare_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("compare")
-    assert main(["compare", "--out", str(out), "--duration-s", "1.2", "--jobs", "2"]) == 0
+    assert (
+        main(["compare", "--out", str(out), "--duration-s", "1.2", "--jobs", "2", "--record"]) == 0
+    )
     return out
 
 
@@ -140,3 +142,23 @@ def test_frame_loss_is_seeded(lossy: RunResult) -> None:
     assert other.stats["frames_dropped_by_message"] != lossy.stats["frames_dropped_by_message"]
     lossless = run_lockstep(LoopConfig(duration_s=0.1))
     assert "frames_dropped" not in lossless.stats
+
+
+def test_compare_records_every_run_with_every_frame(compare_dir: Path) -> None:
+    import json
+
+    from mcap.reader import make_reader
+
+    stats = json.loads((compare_dir / "stats.json").read_text())
+    for name in ("fafs", "as", "ccc", "pid"):
+        path = compare_dir / "logs" / f"nominal-{name}.mcap"
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        counts = {
+            ch.topic: summary.statistics.channel_message_counts[cid]
+            for cid, ch in summary.channels.items()
+        }
+        run = stats[name]  # the run's own counters
+        assert counts["/can/virtual/frames"] == run["frames_recorded"] == run["frames_on_bus"]
+        assert run["frames_on_bus"] > 13 * 1200
