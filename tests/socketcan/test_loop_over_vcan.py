@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +30,7 @@ from hil.transmit import GuardedBus, TransmitError
 DURATION_S = 0.1  # 100 lock-step cycles: the guest runs Python about 13x slower
 TIMEOUT_S = 300.0  # only a failure waits this long
 NMT_ID = Protocol.load().message("NMT").frame_id
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # root may exceed rmem_max
 REALTIME_HZ = float(os.environ.get("STEWART_REALTIME_HZ", "20"))
 
 
@@ -37,6 +39,12 @@ class Tap:
 
     def __init__(self, channel: str) -> None:
         self.bus = can.Bus(interface="socketcan", channel=channel, fd=True)
+        # a large receive buffer: a fast sender must not overrun the (13x slower) guest reader
+        sock = self.bus.socket  # type: ignore[attr-defined]
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 16 << 20)
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
         self.frames: dict[int, list[bytes]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._read, daemon=True)
@@ -270,3 +278,28 @@ def test_in_process_lockstep_over_vcan_equals_the_virtual_bus(vcan_channel: str)
         LoopConfig(duration_s=DURATION_S, bus=BusConfig("socketcan", vcan_channel))
     ).frames
     assert over_vcan == run_lockstep(LoopConfig(duration_s=DURATION_S)).frames
+
+
+def test_replay_of_a_log_onto_vcan_puts_every_frame_back_in_order(vcan_channel: str) -> None:
+    """`hil replay LOG --onto-bus` on SocketCAN: a listener sees the logged frames, in order,
+    with their ids, payloads and FD flags (the committed demo log of tests/data)."""
+    from pathlib import Path
+
+    from hil.cli import main
+    from hil.replay import read_log
+
+    log = Path(__file__).resolve().parents[1] / "data" / "demo-fafs-0.2s.mcap"
+    logged = [m for _, m in read_log(log).frames if not m.is_error_frame]
+    tap = Tap(vcan_channel)
+    tap.start()
+    try:
+        status = main(["replay", str(log), "--onto-bus", "--interface", "socketcan",
+                       "--channel", vcan_channel, "--as-fast-as-possible"])  # fmt: skip
+    finally:
+        frames = tap.stop()
+    assert status == 0
+    expected: dict[int, list[bytes]] = {}
+    for m in logged:
+        if m.arbitration_id != NMT_ID:
+            expected.setdefault(m.arbitration_id, []).append(bytes(m.data))
+    assert frames == expected
