@@ -60,6 +60,7 @@ UNIT = "UNIT_{leg}"
 HEARTBEAT = "HEARTBEAT_{leg}"
 NMT = "NMT"
 UNIT_HEARTBEAT = "UNIT_HEARTBEAT_{leg}"
+EMCY = "EMCY_{leg}"
 
 # Argument order of each typed encoder, by signal name: the DBC may order its signals freely.
 _SYNC_ARGS = (COUNTER_SIGNAL, "cycle_counter")
@@ -72,6 +73,14 @@ _TYPED_ARGS: dict[str, tuple[str, ...]] = {
     EXCHANGE: (COUNTER_SIGNAL, "c_dq", "c_dq_rate"),
     UNIT: (COUNTER_SIGNAL, "mode", "controlword", "force_n", "c_dq", "c_dq_rate"),
     HEARTBEAT: ("state",),
+    EMCY: (
+        COUNTER_SIGNAL,
+        "error_code",
+        "error_register",
+        "drive_status",
+        "reason",
+        "cycle_counter",
+    ),
 }
 
 
@@ -313,6 +322,23 @@ class Protocol:
         """HEARTBEAT_<leg>: NMT state of drive ``leg`` (0x00, 0x04, 0x05 or 0x7F)."""
         codec, packer = self._typed_packer(HEARTBEAT, leg)
         return codec.message(packer(state))
+
+    def encode_emcy(
+        self,
+        leg: int,
+        *,
+        error_code: int,
+        error_register: int,
+        drive_status: int,
+        reason: int,
+        cycle: int,
+        counter: int,
+    ) -> can.Message:
+        """EMCY_<leg>: CiA 301 emergency of drive ``leg`` (``cycle`` is sent mod 256)."""
+        codec, packer = self._typed_packer(EMCY, leg)
+        return codec.message(
+            packer(counter, error_code, error_register, drive_status, reason, cycle % 256)
+        )
 
     def decoder(self) -> Decoder:
         """A fresh receiver (own counter state and rejection counts) on this protocol."""
