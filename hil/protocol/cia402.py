@@ -183,4 +183,3 @@ class EmcyReason(enum.IntEnum):
     SYNC_TIMEOUT = 2
     INJECTED_FAULT = 3
     STROKE_LIMIT = 4
-    QUICK_STOP_COMPLETE = 5
