@@ -165,17 +165,47 @@ def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
         help="workspace trajectory file (columns t,X,Y,Z,alpha,beta,gamma; default: the paper's)",
     )
     parser.add_argument("--substeps", type=int, default=2, help="plant RK4 substeps per period")
+    parser.add_argument(
+        "--config",
+        metavar="RUN.toml",
+        help="run configuration: [monitor] thresholds and reactions, [safe_stop], [faults]",
+    )
+    parser.add_argument(
+        "--dbc", metavar="PATH", help="DBC file (default: the shipped one; must match the contract)"
+    )
+    parser.add_argument(
+        "--no-stop-at-end",
+        dest="stop_at_end",
+        action="store_false",
+        help="end the run without the safe stop (default: decelerate, quick stop, brake)",
+    )
     _add_bus_arguments(parser)
 
 
+def _add_arm_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--arm",
+        action="store_true",
+        help="allow commanding drives on a real interface (anything but virtual and vcan)",
+    )
+
+
+def _check_armed(args: argparse.Namespace) -> None:
+    from hil.arming import check_arming
+
+    check_arming(args.interface, args.channel, armed=args.arm)
+
+
 def _loop_config(args: argparse.Namespace) -> object:
-    from hil.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig
+    from pathlib import Path
+
+    from hil.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig, load_run_config
     from hil.trajectory import load_csv_trajectory
 
     trajectory = (
         load_csv_trajectory(args.trajectory, blend_s=args.blend_s) if args.trajectory else None
     )
-
+    tables = load_run_config(args.config) if args.config else {}
     return LoopConfig(
         controller=args.controller,
         controller_config=dict(args.controller_config),
@@ -187,6 +217,11 @@ def _loop_config(args: argparse.Namespace) -> object:
         substeps=args.substeps,
         bus=BusConfig(interface=args.interface, channel=args.channel),
         trajectory=trajectory,
+        monitor=tables.get("monitor", {}),
+        safe_stop=tables.get("safe_stop", {}),
+        faults=tables.get("faults"),
+        stop_at_end=args.stop_at_end,
+        dbc_path=Path(args.dbc) if args.dbc else None,
     )
 
 
@@ -202,6 +237,7 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     _add_loop_arguments(parser)
+    _add_arm_argument(parser)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
@@ -209,6 +245,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
     from hil.demo import run_demo
 
+    _check_armed(args)
     run_demo(_loop_config(args), Path(args.out), plots=not args.no_plots)  # type: ignore[arg-type]
     return EXIT_OK
 
@@ -259,6 +296,7 @@ def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     parser.add_argument("--realtime", action="store_true", help="fixed-rate wall-clock loop")
     _add_process_arguments(parser)
     _add_record_argument(parser)
+    _add_arm_argument(parser)
 
 
 def _add_record_argument(parser: argparse.ArgumentParser) -> None:
@@ -291,6 +329,7 @@ def _recording_config(args: argparse.Namespace) -> object:
 def _run_run(args: argparse.Namespace) -> int:
     from hil.processes import run_controller
 
+    _check_armed(args)
     stats = run_controller(
         _recording_config(args),  # type: ignore[arg-type]
         legs=args.legs,

@@ -41,6 +41,7 @@ import numpy as np
 from hil.controllers.base import ControllerConfigError, controller_names
 from hil.lockstep import BusConfig, LoopConfig, prepare, run_lockstep
 from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown, within_factor
+from hil.monitor import LOSSY_BUS
 from hil.runlog import RunLog
 from plant_emulator.params import PlatformParams, load_params
 
@@ -146,6 +147,7 @@ def beyond_scenarios(params: PlatformParams) -> list[Scenario]:
             "without a command that cycle (the drive holds its last one), a lost UNIT/COMMAND "
             "frame makes the drive hold and the neighbours use the exchange they hold.",
             frame_loss=FRAME_LOSS,
+            monitor=LOSSY_BUS,
         ),
     ]
 
@@ -242,6 +244,7 @@ def run_compare(
                     cfg,
                     plant_overrides=dict(sc.plant_overrides),
                     frame_loss=sc.frame_loss,
+                    monitor=LOSSY_BUS if sc.frame_loss else {},
                     frame_loss_seed=FRAME_LOSS_SEED,
                 )
                 jobs_list.append((f"{sc.key}/{name}", cfg))

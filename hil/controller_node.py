@@ -24,21 +24,46 @@ the deadline, with ``None`` for a missing one), calls ``unit.observe_command(leg
 for every leg (the force of the previous cycle's UNIT/COMMAND frame as the bus carried it;
 ``None`` if not seen) and ``unit.observe(leg, measurement, desired)`` for each other leg, then
 ``prepare`` as for any unit. Other units are unaffected.
+
+Lifecycle (:mod:`hil.lifecycle`) and monitoring (:mod:`hil.monitor`): the node starts
+INACTIVE and runs the CiA 402 enable handshake over the command frames (force 0): each drive
+is brought to *switched on*; only when every drive of the node is switched on does the node
+send *enable operation* to all of them at once, so they reach operation enabled at the same
+SYNC and no leg is ever left enabled with a zero force. At the cycle where every drive reports
+operation enabled the node goes ACTIVE and the trajectory starts (its index is the cycle
+minus that activation cycle). A force other than 0 goes only to a drive whose feedback of the
+cycle reported operation enabled. Each cycle the monitor checks feedback, the law and the
+decoder's counts; a trip with reaction ``safe_stop`` starts :mod:`hil.safe_stop` (STOPPING),
+``quick_stop`` sends quick stop at once; when the drives report braked the node is in FAULT
+(after a trip) or INACTIVE (normal end of run, which also runs the safe stop) and
+``finished`` is True.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
 from hil.controllers.base import Desired, Exchange, LegUnit, Measurement
 from hil.errors import ConfigError
+from hil.lifecycle import Lifecycle, Phase
+from hil.monitor import Monitor, Trip
+from hil.protocol.cia402 import (
+    CONTROLWORD,
+    ENABLE_SEQUENCE,
+    Command,
+    EmcyCode,
+    State,
+    state_from_statusword,
+)
 from hil.protocol.codec import (
     COMMAND,
+    EMCY,
     EXCHANGE,
     FEEDBACK,
     FEEDBACK_FD,
@@ -50,16 +75,21 @@ from hil.protocol.codec import (
     UNIT_HEARTBEAT,
     Decoded,
     Protocol,
+    Reason,
 )
+from hil.safe_stop import Ramp, load_config
 
 MODE_CST = 10  # CiA 402 cyclic synchronous torque (force) mode
 NMT_START = 0x01
+NMT_STOP = 0x02
 NMT_OPERATIONAL = 0x05
 
-CONTROLWORD_ENABLE_OPERATION = 0x0F
+CONTROLWORD_ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
+_BRAKED = frozenset({State.SWITCH_ON_DISABLED, State.FAULT, State.NOT_READY_TO_SWITCH_ON})
 
 CycleHook = Callable[[int, int, float, LegUnit], None]
-"""Called after each command: (cycle, leg, force_n, unit) -- for logging only."""
+"""Called after each command of the control law on the trajectory: (trajectory step, leg,
+force_n, unit) -- for logging only. The step is the cycle minus the activation cycle."""
 
 
 def neighbours(leg: int, leg_count: int = 6) -> tuple[int, int]:
@@ -74,6 +104,9 @@ class PortStats:
     neighbour_stale: int = 0
     force_saturated: int = 0
     exchange_saturated: int = 0
+    force_withheld: int = 0  # law ran but the drive was not operation enabled: force 0 sent
+    feedback_late: int = 0
+    cycles_held: int = 0  # law gave no force (it failed): nothing sent, the drive holds
 
 
 @dataclass
@@ -96,6 +129,11 @@ class LegPort:
     observed_cycle: int = -1
     others_missing: int = 0  # other legs' feedback frames missing at prepare time
     commands: dict[int, tuple[int, float]] = field(default_factory=dict)  # leg -> (cycle, N)
+    drive_state: State | None = None  # as this cycle's (or the last) feedback reported
+    fed_cycle: int = -1  # cycle of the last valid feedback
+    late_cycle: int = -1  # a feedback of an older cycle arrived in this cycle
+    measurement: Measurement | None = None  # the last valid one
+    pending_desired: Desired | None = None  # classical: desired of the prepared cycle
 
     def store(self, leg: int, cycle: int, value: Exchange) -> None:
         per_cycle = self.received.setdefault(leg, {})
@@ -132,6 +170,10 @@ class ControllerNode:
         sync_master: bool = True,
         leg_count: int = 6,
         on_command: CycleHook | None = None,
+        stroke_m: tuple[float, float] = (0.0, math.inf),
+        monitor: Mapping[str, Any] | None = None,
+        safe_stop: Mapping[str, Any] | None = None,
+        stop_at_end: bool = True,
     ) -> None:
         self.bus = bus
         self.protocol = protocol
@@ -155,6 +197,8 @@ class ControllerNode:
         self._feedback_all: dict[int, tuple[int, list[LegPort]]] = {}  # fid -> (leg, ports)
         self._exchange: dict[int, tuple[int, list[LegPort]]] = {}  # frame id -> (leg, ports)
         self._commands_seen: dict[int, set[int]] = {}
+        self.desired_rows = tuple(tuple(row) for row in desired)
+        self.steps = len(self.desired_rows)  # trajectory length, cycles
         fb_pattern = FEEDBACK_FD if fd else FEEDBACK
         ex_pattern = UNIT if fd else EXCHANGE
         for leg, unit in sorted(units.items()):
@@ -164,7 +208,7 @@ class ControllerNode:
             port = LegPort(leg, unit, tuple(row[leg - 1] for row in desired), prev_leg, next_leg)
             self.ports[leg] = port
             if unit.needs_all_feedback:
-                port.desired_all = tuple(tuple(row) for row in desired)
+                port.desired_all = self.desired_rows
                 for other in range(1, leg_count + 1):
                     fid = protocol.message(fb_pattern.format(leg=other)).frame_id
                     self._feedback_all.setdefault(fid, (other, []))[1].append(port)
@@ -173,15 +217,22 @@ class ControllerNode:
             for nb in (prev_leg, next_leg):
                 fid = protocol.message(ex_pattern.format(leg=nb)).frame_id
                 self._exchange.setdefault(fid, (nb, []))[1].append(port)
+        self._own_feedback_ids = {
+            protocol.message(fb_pattern.format(leg=leg)).frame_id: leg for leg in self.ports
+        }
         self._command_watch = [p for p in self.ports.values() if p.desired_all is not None]
         # remote legs' command frames (another process hosts them): the master waits for them
         self._command_ids = {
             protocol.message((UNIT if fd else COMMAND).format(leg=leg)).frame_id: leg
             for leg in range(1, leg_count + 1)
         }
+        self._emcy_ids = {
+            protocol.message(EMCY.format(leg=leg)).frame_id: leg for leg in range(1, leg_count + 1)
+        }
         self.leg_count = leg_count
         self._nmt_id = protocol.message(NMT).frame_id
         self.started = False
+        self.stopped = False  # NMT stop received (a node that is not the master)
         self.present: set[str] = set()  # nodes whose heartbeat answered the NMT start
         self._heartbeats = {
             protocol.message(HEARTBEAT.format(leg=leg)).frame_id: f"DRIVE_{leg}"
@@ -197,8 +248,15 @@ class ControllerNode:
         self.expected_nodes = frozenset(self._heartbeats.values())
         # What this node subscribes to (kernel filters and the check in handle()). The master
         # neither needs its own SYNC back nor the commands of the legs it hosts (it knows what
-        # it sent); it waits for the other legs' commands and every node's heartbeat.
-        ids = {self._nmt_id, *self._feedback, *self._feedback_all, *self._exchange}
+        # it sent); it waits for the other legs' commands and every node's heartbeat. Every
+        # node listens to every drive's EMCY: a drive fault anywhere stops the platform.
+        ids = {
+            self._nmt_id,
+            *self._feedback,
+            *self._feedback_all,
+            *self._exchange,
+            *self._emcy_ids,
+        }
         if not sync_master:
             ids.add(self._sync_id)
         else:
@@ -207,12 +265,36 @@ class ControllerNode:
         if self._command_watch:
             ids |= set(self._command_ids)  # every leg's command, for needs_all_feedback units
         self._listened = frozenset(ids)
+        # lifecycle, monitoring, safe stop
+        name = "controller" + (" (SYNC master)" if sync_master else "")
+        self.lifecycle = Lifecycle(f"{name} legs {sorted(self.ports)}")
+        self.monitor = Monitor(
+            monitor,
+            legs=tuple(sorted(self.ports)),
+            period_s=period_s,
+            stroke_m=stroke_m,
+            force_limit_n=self.force_limit_n,
+        )
+        self.stop_config = load_config(safe_stop)
+        self.stop_at_end = stop_at_end
+        self.ramp: Ramp | None = None
+        self.stop_phase: str | None = None  # "ramp", "quick_stop", "disable" while STOPPING
+        self.stop_reason = ""
+        self._stop_target = Phase.FAULT
+        self._stop_phase_cycle = -1
+        self._rest_cycles = 0
+        self.finished = False
+        self.stop_log: list[tuple[int, str]] = []  # (cycle, stop phase entered)
+        self.emcy_received: list[dict[str, int]] = []
+        self._events_seen: dict[str, int] = {}
+        self._overruns = 0
+        self._gain_every = int(self.monitor.config["gains"]["every_cycles"])
 
     # --- bus plumbing ------------------------------------------------------------------------
     def can_filters(self) -> list[dict[str, int]]:
         """Kernel filters: NMT, own feedback (every leg's for a ``needs_all_feedback`` unit),
-        neighbours' exchange; SYNC (not the master); the other legs' commands and the
-        heartbeats (the master).
+        neighbours' exchange, every drive's EMCY; SYNC (not the master); the other legs'
+        commands and the heartbeats (the master).
 
         The node's bus must receive its own frames (``receive_own_messages=True``): a unit's
         exchange reaches a neighbour hosted in the same process through the bus, like any other.
@@ -232,6 +314,11 @@ class ControllerNode:
         self._send(self.protocol.encode(NMT, {"command": NMT_START, "node_id": 0}))
         self._announce()
 
+    def stop_network(self) -> None:
+        """Master, after the run: NMT 'stop all nodes' (the emulator and the other controller
+        processes end their loops on it)."""
+        self._send(self.protocol.encode(NMT, {"command": NMT_STOP, "node_id": 0}))
+
     def network_ready(self) -> bool:
         return self.expected_nodes <= self.present
 
@@ -247,6 +334,21 @@ class ControllerNode:
                 self.protocol.encode(UNIT_HEARTBEAT.format(leg=leg), {"state": NMT_OPERATIONAL})
             )
 
+    @property
+    def max_cycles(self) -> int:
+        """Upper bound of the SYNC cycles of a run: enable handshake, trajectory, stop."""
+        c = self.monitor.config
+        stop_s = (
+            c["velocity"]["limit_m_s"] / self.stop_config["decel_m_s2"]
+            + self.stop_config["settle_timeout_s"]
+            + 2 * self.stop_config["quick_stop_timeout_s"]
+        )
+        return c["enable"]["timeout_cycles"] + self.steps + math.ceil(stop_s / self.period_s) + 20
+
+    @property
+    def phase(self) -> Phase:
+        return self.lifecycle.phase
+
     # --- SYNC master -------------------------------------------------------------------------
     def send_sync(self, cycle: int) -> None:
         if not self.sync_master:
@@ -261,12 +363,17 @@ class ControllerNode:
         """True once every leg's command of ``cycle`` was sent or seen on the bus."""
         return len(self._commands_seen.get(cycle, ())) == self.leg_count
 
+    def note_overrun(self, cycle: int, missed: int) -> None:
+        """Realtime master: a SYNC came ``missed`` periods late (counted by the monitor)."""
+        self._overruns += max(missed, 1)
+
     # --- receiving ---------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> None:
         """React to one received frame; a bad or unexpected frame is counted, never raised."""
         fid = msg.arbitration_id
-        if fid not in self._listened:
+        if fid not in self._listened or msg.is_error_frame or msg.is_extended_id:
             self.unexpected += 1
+            self.rejections["not_subscribed"] += 1
             return
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
@@ -295,8 +402,15 @@ class ControllerNode:
                 self._on_sync(int(result.values["cycle_counter"]))
             return
         if fid == self._nmt_id:
-            if not self.sync_master and result.values["command"] == NMT_START:
+            command = result.values["command"]
+            if not self.sync_master and command == NMT_START:
                 self._announce()
+            elif not self.sync_master and command == NMT_STOP:
+                self.stopped = True
+            return
+        emcy_leg = self._emcy_ids.get(fid)
+        if emcy_leg is not None:
+            self._on_emcy(emcy_leg, result)
             return
         node = self._heartbeats.get(fid)
         if node is not None:
@@ -316,13 +430,36 @@ class ControllerNode:
             for p in self._command_watch:
                 p.commands[leg] = commanded
 
+    def _on_emcy(self, leg: int, emcy: Decoded) -> None:
+        values = {k: int(v) for k, v in emcy.values.items()}
+        values["leg"] = leg
+        values["cycle"] = self.cycle
+        self.emcy_received.append(values)
+        code = values["error_code"]
+        if code == EmcyCode.NO_ERROR:
+            return  # error reset
+        try:
+            label = EmcyCode(code).name.lower().replace("_", " ")
+        except ValueError:
+            label = "unknown code"
+        self._apply(
+            self.monitor.drive(
+                self.cycle,
+                leg,
+                f"EMCY 0x{code:04X} ({label}), error register 0x{values['error_register']:02X}, "
+                f"reason {values['reason']}, drive status 0x{values['drive_status']:02X}",
+            )
+        )
+
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle
         if previous >= 0:
             for port in self.ports.values():
                 if port.done_cycle != previous:
                     port.stats.cycles_missed += 1  # no command for it: the drive holds the last
+            self._end_of_cycle(previous)
         self.cycle = cycle
+        self._advance_phase(cycle)
 
     def _cycle_of(self, counter: int) -> int:
         """The latest cycle <= the current one whose alive counter is ``counter``."""
@@ -334,21 +471,234 @@ class ControllerNode:
                 self._commands_seen[cycle].add(leg)
                 return
 
-    def _on_feedback(self, port: LegPort, fb: Decoded) -> None:
-        k = self.cycle
-        if k < 0 or fb.counter != k % 16 or port.prepared_cycle == k or k >= len(port.desired):
-            port.stats.feedback_missing += 1  # not for the current cycle: not used
+    # --- lifecycle ---------------------------------------------------------------------------
+    def step_of(self, cycle: int) -> int | None:
+        """Trajectory step of ``cycle`` (None before activation)."""
+        active = self.lifecycle.active_cycle
+        return None if active is None else cycle - active
+
+    def _end_of_cycle(self, cycle: int) -> None:
+        """After cycle ``cycle``'s traffic (at the next SYNC): the per-cycle checks."""
+        d = self.decoder
+        counts = {
+            "counter_jump": d.jumps_accepted + d.rejections[Reason.COUNTER_JUMP],
+            "stale": d.rejections[Reason.STALE],
+            "crc_failure": d.rejections[Reason.BAD_CRC],
+            "sync_overrun": self._overruns,
+        }
+        events = {k: v - self._events_seen.get(k, 0) for k, v in counts.items()}
+        self._events_seen = counts
+        if self.phase is Phase.FAULT or self.finished:
             return
-        measurement = Measurement(float(fb.values["position_m"]), float(fb.values["velocity_m_s"]))
-        self._prepare_and_send(port, measurement)
+        fed = {leg for leg, p in self.ports.items() if p.fed_cycle == cycle}
+        late = {leg for leg, p in self.ports.items() if p.late_cycle == cycle}
+        if self.phase is Phase.INACTIVE:
+            fed = set(self.ports)  # before activation the enable timeout supervises feedback
+        for trip in self.monitor.end_of_cycle(cycle, fed, late, events):
+            self._apply(trip)
+        if self.stop_phase in ("ramp", "hold"):
+            rest = self.stop_config["rest_velocity_m_s"]
+            at_rest = all(
+                p.measurement is not None
+                and p.fed_cycle == cycle
+                and abs(p.measurement.q_dot_m_s) < rest
+                for p in self.ports.values()
+            )
+            self._rest_cycles = self._rest_cycles + 1 if at_rest else 0
+
+    def _advance_phase(self, cycle: int) -> None:
+        """At SYNC ``cycle``: end of the trajectory, progress of a stop, enable timeout."""
+        phase = self.phase
+        if phase is Phase.INACTIVE and not self.finished:
+            waiting = [
+                f"leg {leg} {p.drive_state.label if p.drive_state else 'no feedback'}"
+                for leg, p in self.ports.items()
+                if p.drive_state is not State.OPERATION_ENABLED
+            ]
+            trip = self.monitor.enable_timeout(cycle, ", ".join(waiting))
+            if trip is not None:
+                self._apply(trip)
+        elif phase is Phase.ACTIVE:
+            step = self.step_of(cycle)
+            if step is not None and step >= self.steps:
+                if self.stop_at_end:
+                    self._begin_stop("end of run", Phase.INACTIVE, cycle, ramp=True)
+                else:
+                    self.lifecycle.go(Phase.STOPPING, cycle, "end of run (no stop)")
+                    self.lifecycle.go(Phase.INACTIVE, cycle, "end of run")
+                    self.finished = True
+        elif phase is Phase.STOPPING:
+            self._progress_stop(cycle)
+
+    def _progress_stop(self, cycle: int) -> None:
+        cfg = self.stop_config
+        since_s = (cycle - self._stop_phase_cycle) * self.period_s
+        if self.stop_phase in ("ramp", "hold"):
+            ramp = self.ramp
+            if ramp is not None and cycle > ramp.end_cycle:
+                self.stop_phase = "hold"
+                settled = self._rest_cycles >= cfg["hold_cycles"]
+                overdue = (cycle - ramp.end_cycle) * self.period_s > cfg["settle_timeout_s"]
+                if settled or overdue:
+                    self._enter("quick_stop", cycle)
+        elif self.stop_phase == "quick_stop":
+            if all(p.drive_state in _BRAKED for p in self.ports.values()):
+                self._complete_stop(cycle)
+            elif since_s > cfg["quick_stop_timeout_s"]:
+                self._enter("disable", cycle)
+        elif self.stop_phase == "disable" and (
+            all(p.drive_state in _BRAKED for p in self.ports.values())
+            or since_s > (cfg["quick_stop_timeout_s"])
+        ):
+            self._complete_stop(cycle)
+
+    def _enter(self, stop_phase: str, cycle: int) -> None:
+        self.stop_phase = stop_phase
+        self._stop_phase_cycle = cycle
+        self.stop_log.append((cycle, stop_phase))
+
+    def _complete_stop(self, cycle: int) -> None:
+        braked = all(p.drive_state in _BRAKED for p in self.ports.values())
+        how = "drives braked" if braked else "drives did not all report braked"
+        self.lifecycle.go(
+            self._stop_target, cycle, f"stop complete ({how}) after: {self.stop_reason}"
+        )
+        self.stop_phase = None
+        self.finished = True
+
+    def _begin_stop(self, reason: str, target: Phase, cycle: int, *, ramp: bool) -> None:
+        self.stop_reason = reason
+        self._stop_target = target
+        self.lifecycle.go(Phase.STOPPING, cycle, reason)
+        if not ramp:
+            self._enter("quick_stop", cycle)
+            return
+        # Every leg gets a ramp (a unit with needs_all_feedback uses all six). Start: the leg's
+        # last measurement (own legs; other legs as a needs_all_feedback unit observed them),
+        # else its desired values. Duration: from every leg's desired speed, so that nodes
+        # hosting different legs stop together; after a trip also from the measured speeds.
+        step = self.step_of(cycle) or 0
+        row = self.desired_rows[min(max(step, 0), self.steps - 1)] if self.steps else ()
+        fastest = max((abs(d.q_dot_m_s) for d in row), default=0.0)
+        observed: dict[int, Measurement] = {}
+        for port in self._command_watch:
+            observed.update(port.observed)
+        state: dict[int, tuple[float, float]] = {}
+        for leg in range(1, self.leg_count + 1):
+            port = self.ports.get(leg)
+            m = port.measurement if port is not None else observed.get(leg)
+            if m is not None:
+                state[leg] = (m.q_m, m.q_dot_m_s)
+                if target is Phase.FAULT and port is not None:
+                    fastest = max(fastest, abs(m.q_dot_m_s))
+            elif row:
+                state[leg] = (row[leg - 1].q_m, row[leg - 1].q_dot_m_s)
+        decel = self.stop_config["decel_m_s2"]
+        self.ramp = Ramp.plan(cycle, self.period_s, state, decel, duration_s=fastest / decel)
+        self._rest_cycles = 0
+        self._enter("ramp", cycle)
+
+    def _apply(self, trip: Trip | None) -> None:
+        """Apply a monitor trip's reaction (warnings are only recorded)."""
+        if trip is None or trip.reaction == "warn" or self.finished:
+            return
+        phase = self.phase
+        k = max(self.cycle, 0)
+        if phase is Phase.INACTIVE:
+            # nothing moves yet (every drive braked or just enabled with force 0): disable
+            self.stop_reason = str(trip)
+            self.lifecycle.go(Phase.STOPPING, k, str(trip))
+            self._stop_target = Phase.FAULT
+            self._enter("disable", k)
+        elif phase is Phase.ACTIVE:
+            self._begin_stop(str(trip), Phase.FAULT, k, ramp=trip.reaction == "safe_stop")
+        elif phase is Phase.STOPPING:
+            # a trip during the ramp means the controlled stop is not working: quick stop
+            self._stop_target = Phase.FAULT
+            if self.stop_phase in ("ramp", "hold"):
+                self.stop_reason += f"; then {trip}"
+                self._enter("quick_stop", k)
+
+    def transitions(self) -> list[dict[str, object]]:
+        return self.lifecycle.as_records()
+
+    # --- feedback ------------------------------------------------------------------------------
+    def _accept_feedback(self, port: LegPort, fb: Decoded) -> Measurement | None:
+        """Own feedback of the current cycle: state, measurement and the feedback checks.
+        ``None`` if it is not this cycle's (late: counted) or a second one."""
+        k = self.cycle
+        if k < 0 or fb.counter != k % 16:
+            port.late_cycle = k
+            port.stats.feedback_late += 1
+            return None
+        if port.fed_cycle == k:
+            return None
+        port.fed_cycle = k
+        port.drive_state = state_from_statusword(int(fb.values["status"]))
+        m = Measurement(float(fb.values["position_m"]), float(fb.values["velocity_m_s"]))
+        port.measurement = m
+        if self.phase in (Phase.ACTIVE, Phase.STOPPING):
+            self._apply(self.monitor.feedback(k, port.leg, m.q_m, m.q_dot_m_s))
+            if self.phase is Phase.ACTIVE and port.drive_state is not State.OPERATION_ENABLED:
+                label = port.drive_state.label if port.drive_state else "undefined"
+                self._apply(
+                    self.monitor.drive(k, port.leg, f"drive left operation enabled: now {label}")
+                )
+        return m
+
+    def _runs_law(self) -> bool:
+        return self.phase is Phase.ACTIVE or (
+            self.phase is Phase.STOPPING and self.stop_phase in ("ramp", "hold")
+        )
+
+    def _desired(self, port: LegPort, cycle: int) -> Desired | None:
+        if self.phase is Phase.STOPPING and self.ramp is not None:
+            return self.ramp.desired(port.leg, cycle)
+        step = self.step_of(cycle)
+        if step is None or not 0 <= step < len(port.desired):
+            return None
+        return port.desired[step]
+
+    def _desired_row(self, cycle: int) -> tuple[Desired, ...] | None:
+        if self.phase is Phase.STOPPING and self.ramp is not None:
+            ramp = self.ramp
+            return tuple(ramp.desired(leg, cycle) for leg in range(1, self.leg_count + 1))
+        step = self.step_of(cycle)
+        if step is None or not 0 <= step < self.steps:
+            return None
+        return self.desired_rows[step]
+
+    def _on_feedback(self, port: LegPort, fb: Decoded) -> None:
+        if port.prepared_cycle == self.cycle:
+            port.stats.feedback_missing += 1  # a second frame for this cycle: not used
+            return
+        m = self._accept_feedback(port, fb)
+        if m is None:
+            port.stats.feedback_missing += 1
+            return
+        self._dispatch(port, m)
+
+    def _dispatch(self, port: LegPort, m: Measurement) -> None:
+        if self.phase is Phase.INACTIVE:
+            self._try_enable()
+        elif self._runs_law():
+            self._prepare_and_send(port, m)
+        else:
+            self._send_passive(port)
 
     def _on_any_feedback(self, port: LegPort, leg: int, fb: Decoded) -> None:
         """A ``needs_all_feedback`` port: keep leg ``leg``'s measurement of this cycle; prepare
         once every leg's is in."""
         k = self.cycle
-        if k < 0 or fb.counter != k % 16 or port.prepared_cycle == k or k >= len(port.desired):
-            if leg == port.leg:
-                port.stats.feedback_missing += 1  # not for the current cycle: not used
+        if leg == port.leg:
+            if port.prepared_cycle == k:
+                port.stats.feedback_missing += 1
+                return
+            m = self._accept_feedback(port, fb)
+            if m is None:
+                port.stats.feedback_missing += 1
+                return
+        elif k < 0 or fb.counter != k % 16:
             return
         if port.observed_cycle != k:
             port.observed = {}
@@ -356,15 +706,21 @@ class ControllerNode:
         port.observed[leg] = Measurement(
             float(fb.values["position_m"]), float(fb.values["velocity_m_s"])
         )
+        if port.fed_cycle != k:
+            return  # own feedback not in yet
+        if not self._runs_law():
+            if leg == port.leg:
+                self._dispatch(port, port.observed[leg])
+            return
         if len(port.observed) == self.leg_count:
             self._prepare_observed(port)
 
     def _prepare_observed(self, port: LegPort) -> None:
         """Hand a ``needs_all_feedback`` unit the other legs' values, then prepare and send."""
         k = self.cycle
-        if port.desired_all is None:  # pragma: no cover - set for every such port
-            raise ConfigError(f"leg {port.leg}: port has no desired table for all legs")
-        row = port.desired_all[k]
+        row = self._desired_row(k)
+        if row is None:
+            return
         for leg in range(1, self.leg_count + 1):
             seen = port.commands.get(leg)
             fresh = seen is not None and seen[0] == k - 1
@@ -377,9 +733,108 @@ class ControllerNode:
                 port.unit.observe(leg, got, row[leg - 1])
         self._prepare_and_send(port, port.observed[port.leg])
 
+    # --- commands ------------------------------------------------------------------------------
+    def _try_enable(self) -> None:
+        """INACTIVE: once every port has this cycle's feedback, either activate (every drive
+        operation enabled) or send the next handshake controlword to each drive."""
+        k = self.cycle
+        if any(p.fed_cycle != k for p in self.ports.values()):
+            return
+        states = [p.drive_state for p in self.ports.values()]
+        if all(s is State.OPERATION_ENABLED for s in states):
+            self.lifecycle.go(Phase.ACTIVE, k, "every drive operation enabled")
+            for port in self.ports.values():
+                if port.prepared_cycle == k or port.measurement is None:
+                    continue
+                if port.desired_all is not None:
+                    if len(port.observed) == self.leg_count and port.observed_cycle == k:
+                        self._prepare_observed(port)
+                    # else: the other legs' feedback is still coming; it runs then
+                else:
+                    self._prepare_and_send(port, port.measurement)
+            return
+        for port in self.ports.values():
+            self._send_passive(port)
+
+    def _handshake_controlword(self, port: LegPort) -> int:
+        state = port.drive_state
+        ready = all(
+            p.drive_state in (State.SWITCHED_ON, State.OPERATION_ENABLED)
+            for p in self.ports.values()
+        )
+        if state in (State.SWITCHED_ON, State.OPERATION_ENABLED):
+            # enable all at once; one not ready yet: the others wait switched on
+            command = Command.ENABLE_OPERATION if ready else Command.SWITCH_ON
+        elif state is not None and state in ENABLE_SEQUENCE:
+            command = ENABLE_SEQUENCE[state]
+        else:
+            command = Command.DISABLE_VOLTAGE  # fault, quick stop, not ready: wait
+        return CONTROLWORD[command]
+
+    def _passive_controlword(self, port: LegPort) -> int:
+        if self.phase is Phase.INACTIVE and not self.finished and self.stop_phase is None:
+            return self._handshake_controlword(port)
+        if self.stop_phase == "quick_stop":
+            return CONTROLWORD[Command.QUICK_STOP]
+        return CONTROLWORD[Command.DISABLE_VOLTAGE]
+
+    def _send_passive(self, port: LegPort) -> None:
+        """Force 0 and the controlword of the phase (handshake, quick stop, disable).
+
+        While the law drives the legs (active, or the safe stop's ramp) a port whose law gave
+        no force this cycle sends nothing: its drive holds the last command (CST zero-order
+        hold, supervised by the drive's watchdog) -- neither a zero force nor a disable,
+        which would drop or brake a moving leg."""
+        k = self.cycle
+        if port.done_cycle == k:
+            return
+        if self._runs_law():
+            port.prepared_cycle = k
+            port.done_cycle = k
+            port.stats.cycles_held += 1
+            if self.sync_master:
+                self._commands_seen.setdefault(k, set()).add(port.leg)
+            return
+        port.prepared_cycle = k
+        port.done_cycle = k
+        cw = self._passive_controlword(port)
+        if self.fd:
+            msg = self.protocol.encode_unit_frame(
+                port.leg,
+                force_n=0.0,
+                controlword=cw,
+                mode=MODE_CST,
+                c_dq=0.0,
+                c_dq_rate=0.0,
+                counter=k % 16,
+            )
+        else:
+            msg = self.protocol.encode_command(
+                port.leg, force_n=0.0, controlword=cw, mode=MODE_CST, counter=k % 16
+            )
+        self._send(msg)
+        if self.sync_master:
+            self._commands_seen.setdefault(k, set()).add(port.leg)
+
+    def _law_failed(self, port: LegPort, exc: Exception) -> None:
+        """The control law raised (non-finite input/output, a state error): not swallowed --
+        recorded with its message, the node reacts (quick stop by default), force 0 sent."""
+        self._apply(self.monitor.non_finite(self.cycle, port.leg, f"{type(exc).__name__}: {exc}"))
+        port.done_cycle = -1
+        self._send_passive(port)
+
     def _prepare_and_send(self, port: LegPort, measurement: Measurement) -> None:
         k = self.cycle
-        ex = port.unit.prepare(k * self.period_s, measurement, port.desired[k])
+        desired = self._desired(port, k)
+        if desired is None:
+            self._send_passive(port)
+            return
+        try:
+            ex = port.unit.prepare(k * self.period_s, measurement, desired)
+        except Exception as exc:  # the law's failure is a monitored fault, acted on
+            port.prepared_cycle = k
+            self._law_failed(port, exc)
+            return
         port.prepared_cycle = k
         c_dq = self._clip(ex.c_dq, self._c_dq_max, port, "exchange")
         c_dq_rate = self._clip(ex.c_dq_dot, self._c_dq_rate_max, port, "exchange")
@@ -388,7 +843,9 @@ class ControllerNode:
             nxt, ok_n = port.neighbour(port.next_leg, k - 1)
             if k > 0 and not (ok_p and ok_n):
                 port.stats.neighbour_stale += 1
-            force = self._finish(port, prev, nxt)
+            force = self._finish(port, prev, nxt, measurement, desired)
+            if force is None:
+                return
             self._send(
                 self.protocol.encode_unit_frame(
                     port.leg,
@@ -407,6 +864,7 @@ class ControllerNode:
                     port.leg, c_dq=c_dq, c_dq_rate=c_dq_rate, counter=k % 16
                 )
             )
+            port.pending_desired = desired
             self._try_finish(port)
 
     def _try_finish(self, port: LegPort, *, deadline: bool = False) -> None:
@@ -419,7 +877,11 @@ class ControllerNode:
         nxt, ok_n = port.neighbour(port.next_leg, k)
         if not (ok_p and ok_n):
             port.stats.neighbour_stale += 1
-        force = self._finish(port, prev, nxt)
+        if port.measurement is None or port.pending_desired is None:
+            return
+        force = self._finish(port, prev, nxt, port.measurement, port.pending_desired)
+        if force is None:
+            return
         self._send(
             self.protocol.encode_command(
                 port.leg,
@@ -431,16 +893,43 @@ class ControllerNode:
         )
         self._command_sent(port, force)
 
-    def _finish(self, port: LegPort, prev: Exchange, nxt: Exchange) -> float:
-        force = port.unit.update(prev, nxt)
-        port.done_cycle = self.cycle
-        return self._clip(force, self.force_limit_n, port, "force")
+    def _finish(
+        self,
+        port: LegPort,
+        prev: Exchange,
+        nxt: Exchange,
+        measurement: Measurement,
+        desired: Desired,
+    ) -> float | None:
+        """The force of eq. (18) after the checks; ``None`` if the law failed (handled)."""
+        try:
+            force = port.unit.update(prev, nxt)
+        except Exception as exc:  # the law's failure is a monitored fault, acted on
+            self._law_failed(port, exc)
+            return None
+        k = self.cycle
+        port.done_cycle = k
+        monitor = self.monitor
+        self._apply(monitor.command(k, port.leg, force, measurement.q_m, desired.q_m))
+        if k % self._gain_every == 0:
+            self._apply(monitor.gains(k, port.leg, port.unit.state()))
+        clipped = self._clip(force, self.force_limit_n, port, "force")
+        if port.drive_state is not State.OPERATION_ENABLED:
+            port.stats.force_withheld += 1
+            return 0.0  # never a force to a drive that is not operation enabled
+        return clipped
 
     def _command_sent(self, port: LegPort, force: float) -> None:
         if self.sync_master:
             self._commands_seen.setdefault(self.cycle, set()).add(port.leg)
-        if self.on_command is not None:
-            self.on_command(self.cycle, port.leg, force, port.unit)
+        step = self.step_of(self.cycle)
+        if (
+            self.on_command is not None
+            and self.phase is Phase.ACTIVE
+            and step is not None
+            and 0 <= step < self.steps
+        ):
+            self.on_command(step, port.leg, force, port.unit)
 
     @staticmethod
     def _clip(value: float, limit: float, port: LegPort, what: str) -> float:
@@ -455,20 +944,29 @@ class ControllerNode:
     def on_deadline(self) -> None:
         """The cycle's traffic is over (lock-step quiescence, or a timeout): units still
         waiting for a neighbour compute with the values they hold; a unit without its own
-        feedback sends nothing (the drive holds its last command)."""
+        feedback sends nothing (the drive holds its last command); before activation the
+        drives whose feedback came get their handshake controlword."""
         k = self.cycle
+        if k < 0:
+            return
+        if self.phase is Phase.INACTIVE or not self._runs_law():
+            for port in self.ports.values():
+                if port.fed_cycle == k and port.done_cycle != k:
+                    self._send_passive(port)
+                elif port.fed_cycle != k:
+                    port.stats.feedback_missing += 1
+            return
         for port in self.ports.values():
             if (
                 port.prepared_cycle != k
                 and port.desired_all is not None
-                and 0 <= k < len(port.desired)
                 and port.observed_cycle == k
                 and port.leg in port.observed
+                and port.fed_cycle == k
             ):
                 self._prepare_observed(port)  # own feedback in, another leg's missing
             if port.prepared_cycle != k:
-                if k >= 0:
-                    port.stats.feedback_missing += 1
+                port.stats.feedback_missing += 1
                 continue
             if not self.fd:
                 self._try_finish(port, deadline=True)

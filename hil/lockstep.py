@@ -47,6 +47,7 @@ from hil.controllers.base import (
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import HilError
 from hil.protocol.busload import check_budget
+from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
 from hil.protocol.profiles import Profile, load_profile
 from hil.protocol.schedule import heartbeat_due
@@ -55,6 +56,7 @@ from hil.runlog import RunLog
 from hil.trajectory import JointTable, JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
 from plant_emulator.errors import ParameterError
+from plant_emulator.faults import FaultPlan
 from plant_emulator.kinematics import Kinematics
 from plant_emulator.node import EmulatorNode, TruthHook
 from plant_emulator.params import (
@@ -66,6 +68,7 @@ from plant_emulator.params import (
 from plant_emulator.plant import Plant
 
 DEFAULT_PROFILE = "fd-1M-8M"
+_BRAKED_STATES = frozenset({State.SWITCH_ON_DISABLED, State.FAULT, State.NOT_READY_TO_SWITCH_ON})
 KERNEL_QUIET_S = 0.0005
 KERNEL_GIVE_UP_S = 2.0
 GAIN_KEYS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
@@ -137,6 +140,12 @@ class LoopConfig:
     plant_overrides: Mapping[str, object] = field(default_factory=dict)  # plant only
     frame_loss: float = 0.0  # probability that a cyclic frame (not SYNC) is lost on the bus
     frame_loss_seed: int = 0
+    monitor: Mapping[str, Any] = field(default_factory=dict)  # [monitor] table (hil.monitor)
+    safe_stop: Mapping[str, Any] = field(default_factory=dict)  # [safe_stop] (hil.safe_stop)
+    faults: Mapping[str, Any] | None = None  # [faults] table (plant_emulator.faults)
+    stop_at_end: bool = True  # end the run with the safe stop (ramp, quick stop, brake)
+    kill_controller_at_cycle: int | None = None  # lock-step: the controller process dies here
+    dbc_path: Path | None = None  # None: the shipped DBC (any DBC must pass the contract)
 
 
 @dataclass
@@ -240,6 +249,43 @@ class RunSetup:
         return len(self.desired)
 
 
+def check_run_tables(cfg: LoopConfig) -> None:
+    """Validate the [monitor], [safe_stop] and [faults] tables at start (names field, value,
+    limit); the nodes validate them again when they are built."""
+    from hil.monitor import SCHEMA as MONITOR_SCHEMA
+    from hil.safe_stop import load_config
+    from hil.schema import validate
+
+    validate(cfg.monitor, MONITOR_SCHEMA, "monitor.")
+    load_config(cfg.safe_stop)
+    if cfg.kill_controller_at_cycle is not None and cfg.kill_controller_at_cycle < 0:
+        raise HilError(f"kill_controller_at_cycle: value {cfg.kill_controller_at_cycle} is below 0")
+
+
+RUN_TABLES = ("monitor", "safe_stop", "faults")
+
+
+def load_run_config(path: str | Path) -> dict[str, Any]:
+    """A run configuration file: TOML with the tables [monitor], [safe_stop], [faults]
+    (each optional); anything else is refused, naming it."""
+    source = Path(path)
+    try:
+        data = tomllib.loads(source.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise HilError(f"run config '{source}': cannot be read ({exc.strerror})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise HilError(f"run config '{source}': not valid TOML ({exc})") from exc
+    for key, value in data.items():
+        if key not in RUN_TABLES:
+            raise HilError(
+                f"run config '{source}': '{key}' is not a known table "
+                f"(allowed: {', '.join(RUN_TABLES)})"
+            )
+        if not isinstance(value, dict):
+            raise HilError(f"run config '{source}': '{key}' = {value!r} must be a table")
+    return data
+
+
 def overridden_params(path: str | Path | None, overrides: Mapping[str, object]) -> PlatformParams:
     """The parameter file at ``path`` (None: the shipped one) with dotted-key ``overrides``,
     validated like any parameter file; a key that is not in the file is refused."""
@@ -262,8 +308,9 @@ def prepare(cfg: LoopConfig) -> RunSetup:
     profile = load_profile(cfg.profile)
     if cfg.rate_hz is not None:
         profile = profile.replace(rate_hz=cfg.rate_hz)
-    protocol = Protocol.load()
+    protocol = Protocol.load(cfg.dbc_path)
     check_budget(profile, protocol=protocol)
+    check_run_tables(cfg)
     params = load_params(cfg.params_path)
     workspace = build_trajectory(cfg)
     kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
@@ -297,10 +344,21 @@ def make_driven_plant(setup: RunSetup, cfg: LoopConfig) -> DrivenPlant:
     return DrivenPlant(plant)
 
 
+def make_fault_plan(setup: RunSetup, cfg: LoopConfig) -> FaultPlan | None:
+    """The run's [faults] table as a seeded plan (None: no faults configured)."""
+    if not cfg.faults:
+        return None
+    return FaultPlan.from_config(cfg.faults, period_s=setup.period_s, protocol=setup.protocol)
+
+
 def make_emulator(
-    setup: RunSetup, driven: DrivenPlant, *, on_truth: TruthHook | None = None
+    setup: RunSetup,
+    driven: DrivenPlant,
+    *,
+    on_truth: TruthHook | None = None,
+    faults: FaultPlan | None = None,
 ) -> EmulatorNode:
-    """The six drives (the caller attaches the bus)."""
+    """The six drives (the caller attaches the bus, wrapped by ``faults.wrap`` if any)."""
     profile = setup.profile
     return EmulatorNode(
         driven,
@@ -310,6 +368,8 @@ def make_emulator(
         period_s=setup.period_s,
         on_truth=on_truth,
         heartbeat_due=lambda leg, cycle: heartbeat_due(profile, leg, cycle),
+        feedback_filter=None if faults is None else faults.feedback_filter,
+        on_cycle=None if faults is None else faults.on_cycle,
     )
 
 
@@ -326,6 +386,7 @@ def make_controller(
     if is_model_based(cfg.controller) and cfg.params_path is not None:
         config.setdefault(MODEL_PARAMS_KEY, str(cfg.params_path))  # the controller's model
     units = make_leg_units(cfg.controller, config, period_s=setup.period_s)
+    params = setup.params
     return ControllerNode(
         {leg: units[leg - 1] for leg in legs},
         setup.desired,
@@ -333,9 +394,13 @@ def make_controller(
         setup.protocol,
         fd=setup.profile.fd,
         period_s=setup.period_s,
-        force_limit_n=setup.params.drive.force_limit_n,
+        force_limit_n=params.drive.force_limit_n,
         sync_master=sync_master,
         on_command=on_command,
+        stroke_m=(params.stroke_min_m, params.stroke_max_m),
+        monitor=cfg.monitor,
+        safe_stop=cfg.safe_stop,
+        stop_at_end=cfg.stop_at_end,
     )
 
 
@@ -395,17 +460,17 @@ def run_lockstep(
     driven = make_driven_plant(setup, cfg)
     plant = driven.plant
 
-    pose = np.zeros((n, 6))
+    truth: list[np.ndarray] = []  # pose at every SYNC (enable handshake and stop included)
     force = np.zeros((n, 6))
     coupling = np.ones((n, 6))
     gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
     estimates = np.full((n, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S replicas)
 
     def on_truth(cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
-        if cycle < n:
-            pose[cycle] = p
-            if recorder is not None:
-                record_truth(recorder, t_s, p)
+        while len(truth) <= cycle:
+            truth.append(p)
+        if recorder is not None:
+            record_truth(recorder, t_s, p)
 
     def on_command(cycle: int, leg: int, f: float, unit: LegUnit) -> None:
         if cycle < n:
@@ -429,7 +494,8 @@ def run_lockstep(
     buses: list[can.BusABC] = []
     try:
         controller = make_controller(setup, cfg, on_command=on_command)
-        emulator = make_emulator(setup, driven, on_truth=on_truth)
+        faults = make_fault_plan(setup, cfg)
+        emulator = make_emulator(setup, driven, on_truth=on_truth, faults=faults)
         # the units' exchange frames reach the co-hosted neighbours through the bus: loopback on
         controller.bus = cfg.bus.open(
             fd=profile.fd, can_filters=controller.can_filters(), receive_own_messages=True
@@ -437,16 +503,18 @@ def run_lockstep(
         buses.append(controller.bus)
         emulator.bus = cfg.bus.open(fd=profile.fd, can_filters=emulator.can_filters())
         buses.append(emulator.bus)
+        if faults is not None:
+            emulator.bus = faults.wrap(emulator.bus)  # shutdown closes the wrapped bus too
         tap = RecorderTap(cfg.bus.open(fd=profile.fd), protocol, recorder, cfg.bus.interface)
         buses.append(tap.bus)
         foreign = cfg.bus.open(fd=profile.fd) if injector is not None else None
         if foreign is not None:
             buses.append(foreign)
-        participants = (
+        participants: list[tuple[can.BusABC, Callable[[can.Message], None]]] = [
             (controller.bus, controller.handle),
             (emulator.bus, emulator.handle),
             (tap.bus, tap.handle),
-        )
+        ]
         dropper: FrameDropper | None = None
 
         def drain() -> bool:
@@ -489,7 +557,11 @@ def run_lockstep(
         if cfg.frame_loss > 0:  # cyclic operation only: the start-up handshake is not lossy
             sync_ids = {protocol.message(name).frame_id for name in (SYNC, SYNC_FD)}
             dropper = FrameDropper(cfg.frame_loss, cfg.frame_loss_seed, setup.period_s, sync_ids)
-        for k in range(n):
+        killed_at = cfg.kill_controller_at_cycle
+        k = 0
+        while not controller.finished and k < controller.max_cycles:
+            if killed_at is not None and k >= killed_at:
+                break
             controller.send_sync(k)
             if foreign is not None and injector is not None:
                 for msg in injector(k):
@@ -499,24 +571,44 @@ def run_lockstep(
             drain()
             if progress is not None:
                 progress(k)
+            k += 1
+        if killed_at is not None:
+            # the controller process is gone: no SYNC, no commands. The drives' clocks go on
+            # (idle_period stands in for their wall clock) until their watchdogs brake them.
+            participants[0] = (controller.bus, lambda msg: None)  # nobody reads its socket
+            for _ in range(controller.max_cycles - k):
+                emulator.idle_period()
+                drain()
+                if all(s in _BRAKED_STATES for s in emulator.drive_states()):
+                    break
+        else:
+            controller.stop_network()
         settle(lambda: True, quiet_s=0.05)  # the tap's last frames
-        q = np.array([plant.kinematics.inverse(p) for p in pose])
-        pose_desired = np.array([workspace.sample(float(t))[0] for t in table.times_s])
+        sync_cycles = k
+        active = controller.lifecycle.active_cycle
+        steps = 0 if active is None else max(0, min(n, len(truth) - active))
+        first = 0 if active is None else active
+        pose = np.array(truth[first : first + steps]).reshape(-1, 6)
+        n_log = steps
+        table_times = table.times_s[:n_log]
+        q = np.array([plant.kinematics.inverse(p) for p in pose]).reshape(-1, 6)
+        pose_desired = np.array([workspace.sample(float(t))[0] for t in table_times]).reshape(-1, 6)
         log = RunLog(
-            table.times_s.copy(),
+            table_times.copy(),
             pose,
             pose_desired,
             q,
-            np.array(table.q_m),
-            force,
-            coupling,
-            gains={k: v for k, v in gains.items() if np.any(v)},
+            np.array(table.q_m)[:n_log],
+            force[:n_log],
+            coupling[:n_log],
+            gains={k: v[:n_log] for k, v in gains.items() if np.any(v)},
         )
+        estimates = estimates[:n_log]
         replica_spread = None
         if not np.all(np.isnan(estimates)):
             # leg 1's replica (a cycle without its command holds the previous estimate)
             est = estimates[:, 0].copy()
-            for k in range(1, n):
+            for k in range(1, n_log):
                 if np.isnan(est[k, 0]):
                     est[k] = est[k - 1]
             log.estimates = est
@@ -525,14 +617,28 @@ def run_lockstep(
             # how far the six replicas' estimates drift apart (0 on a lossless bus)
             rel = np.abs(estimates - estimates[:, :1]) / np.abs(est[:, None])
             per_cycle = np.nan_to_num(rel, nan=0.0).max(axis=(1, 2))
-            late = per_cycle[table.times_s >= workspace.start_s + 1.0 - 1e-12]
+            late = per_cycle[table_times >= workspace.start_s + 1.0 - 1e-12]
             replica_spread = {
                 "max": float(per_cycle.max()),
                 "max_after_1s": float(late.max()) if late.size else 0.0,
                 "end": float(per_cycle[-1]),
             }
-        stats = {
-            "cycles": n,
+        stats: dict[str, Any] = {
+            "cycles": n_log,
+            "sync_cycles": sync_cycles,
+            "trajectory_cycles": n,
+            "active_cycle": active,
+            "phase": controller.phase.value,
+            "lifecycle": controller.transitions(),
+            "stop_phases": controller.stop_log,
+            "monitor_trips": [str(trip) for trip in controller.monitor.trips[:200]],
+            "monitor_counts": dict(controller.monitor.counts),
+            "emcy_received": controller.emcy_received[:200],
+            "emcy_sent": [list(e) for e in emulator.emcy_sent[:200]],
+            "drive_states": [s.name for s in emulator.drive_states()],
+            "controller_killed_at": killed_at,
+            "faults": None if faults is None else faults.counters(),
+            "fault_log": None if faults is None else faults.log[:200],
             "frames_on_bus": tap.count,
             "frames_recorded": (
                 recorder.frames_recorded.get(cfg.bus.interface, 0) if recorder else 0
@@ -542,6 +648,9 @@ def run_lockstep(
                 r.value: c for r, c in emulator.decoder.rejections.items()
             },
             "controller_unexpected": controller.unexpected,
+            "controller_decoder_rejections": {
+                r.value: c for r, c in controller.decoder.rejections.items()
+            },
             "emulator_rejections": len(emulator.rejected),
             "emulator_missing_commands": dict(emulator.missing_commands),
             "ports": {leg: vars(p.stats) for leg, p in controller.ports.items()},

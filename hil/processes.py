@@ -38,6 +38,7 @@ from hil.lockstep import (
     make_controller,
     make_driven_plant,
     make_emulator,
+    make_fault_plan,
     prepare,
     run_metadata,
 )
@@ -106,13 +107,14 @@ def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
             def on_truth(cycle: int, t_s: float, pose: Any, _force: Any) -> None:
                 record_truth(rec, t_s, pose)
 
-        node = make_emulator(setup, driven, on_truth=on_truth)
+        plan = make_fault_plan(setup, cfg)
+        node = make_emulator(setup, driven, on_truth=on_truth, faults=plan)
         with cfg.bus.open(fd=setup.profile.fd, can_filters=node.can_filters()) as raw:
             if recorder is not None:
                 tap = FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
-            bus = GuardedBus(raw, "retry", tap=tap)
+            bus = GuardedBus(raw if plan is None else plan.wrap(raw), "retry", tap=tap)
             node.bus = bus  # type: ignore[assignment]
-            while node.cycle < setup.cycles - 1:
+            while not node.stopped:
                 node.handle(_recv(bus, timeout_s, "emulator waiting for SYNC or commands"))
                 stats.frames_handled += 1
     finally:
@@ -124,6 +126,8 @@ def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
         "rejections": {r.value: c for r, c in node.decoder.rejections.items()},
         "encode_errors": len(node.encode_errors),
         "final_pose": driven.plant.pose.tolist(),
+        "drive_states": [s.name for s in node.drive_states()],
+        "emcy_sent": [list(e) for e in node.emcy_sent],
         "transmit": bus.stats(),
     }
     return stats
@@ -187,7 +191,6 @@ def _run_controller_loop(
     timeout_s: float,
     realtime: bool,
 ) -> None:
-    n = setup.cycles
     with cfg.bus.open(
         fd=setup.profile.fd, can_filters=node.can_filters(), receive_own_messages=True
     ) as raw:
@@ -195,10 +198,12 @@ def _run_controller_loop(
         node.bus = bus  # type: ignore[assignment]
         if sync_master and realtime:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
-            stats.extra["realtime"] = _realtime_master(node, bus, n, setup.period_s)  # type: ignore[arg-type]
+            stats.extra["realtime"] = _realtime_master(node, bus, setup.period_s)  # type: ignore[arg-type]
+            node.stop_network()
         elif sync_master:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
-            for k in range(n):
+            k = 0
+            while not node.finished and k < node.max_cycles:
                 node.send_sync(k)
                 deadline = time.monotonic() + timeout_s
                 while not node.cycle_complete(k):
@@ -210,19 +215,11 @@ def _run_controller_loop(
                         break
                     node.handle(msg)
                     stats.frames_handled += 1
+                k += 1
+            node.stop_network()
         else:
-            last = n - 1
-            give_up = math.inf  # realtime: the last cycle may be missed; stop 2 periods after it
-            while not all(p.done_cycle == last for p in node.ports.values()):
-                if node.cycle == last and realtime:
-                    give_up = min(give_up, time.monotonic() + 2 * setup.period_s)
-                    if time.monotonic() > give_up:
-                        break
-                    msg = bus.recv(timeout=setup.period_s)
-                    if msg is None:
-                        continue
-                else:
-                    msg = _recv(bus, timeout_s, f"controller legs {list(legs)} waiting")
+            while not node.stopped:
+                msg = _recv(bus, timeout_s, f"controller legs {list(legs)} waiting")
                 node.handle(msg)
                 stats.frames_handled += 1
     stats.cycles = node.cycle + 1
@@ -230,6 +227,10 @@ def _run_controller_loop(
         {
             "rejections": dict(node.rejections),
             "ports": {leg: vars(p.stats) for leg, p in node.ports.items()},
+            "phase": node.phase.value,
+            "lifecycle": node.transitions(),
+            "monitor_trips": [str(trip) for trip in node.monitor.trips[:200]],
+            "active_cycle": node.lifecycle.active_cycle,
             "transmit": bus.stats(),
         }
     )
@@ -246,9 +247,7 @@ def _percentiles_us(values: list[float]) -> dict[str, float]:
     return {"p50": pick(0.5), "p99": pick(0.99), "max": ordered[-1] * 1e6}
 
 
-def _realtime_master(
-    node: ControllerNode, bus: can.BusABC, n: int, period_s: float
-) -> dict[str, Any]:
+def _realtime_master(node: ControllerNode, bus: can.BusABC, period_s: float) -> dict[str, Any]:
     """Fixed-rate loop with absolute deadlines; returns the per-cycle statistics."""
     lateness: list[float] = []  # SYNC send time minus its deadline
     sync_at: list[tuple[int, float]] = []  # (cycle, SYNC send time)
@@ -258,7 +257,8 @@ def _realtime_master(
     incomplete = 0
     t0 = time.monotonic() + period_s
     k = 0
-    while k < n:
+    n = node.max_cycles
+    while k < n and not node.finished:
         deadline = t0 + k * period_s
         now = time.monotonic()
         if now < deadline - 0.002:
@@ -270,6 +270,7 @@ def _realtime_master(
             missed = min(int(late_by // period_s), n - 1 - k)  # the last SYNC is always sent
             overruns += 1
             skipped += missed
+            node.note_overrun(k, missed)
             k += missed
             deadline = t0 + k * period_s
             late_by = now - deadline

@@ -5,7 +5,14 @@
 * optionally it passes a first-order lag ``tau f_dot = f_cmd - f`` (``drive.force_lag_s``,
   0 = off); over each integration step the plant receives the exact mean of the lagged force;
 * the drive reports leg position and velocity as the wire carries them: rounded to
-  ``position_resolution_m`` / ``velocity_resolution_m_s``, optionally with seeded Gaussian noise.
+  ``position_resolution_m`` / ``velocity_resolution_m_s``, optionally with seeded Gaussian noise;
+* each leg has a holding brake and a stopping ramp (:mod:`plant_emulator.brake`,
+  :attr:`DrivenPlant.constraints`): a braked or ramping leg gets the force that imposes its leg
+  velocity instead of the drive's. Per CiA 402 state (:mod:`plant_emulator.drive_state`, run by
+  :mod:`plant_emulator.node`): operation enabled in mode CST -> free, the drive's force acts
+  (after the brake-release time); quick stop / fault reaction -> the stopping ramp, then
+  braked; every other state (and operation enabled in another mode) -> braked, drive force 0.
+  With every leg free a period costs what it did before the brakes existed.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from plant_emulator.brake import LegConstraints
 from plant_emulator.errors import StateError
 from plant_emulator.params import DriveParams
 from plant_emulator.plant import Plant
@@ -78,29 +86,50 @@ class LegDrives:
 
 
 class DrivenPlant:
-    """A :class:`Plant` behind six :class:`LegDrives`: the emulator's physics without a bus."""
+    """A :class:`Plant` behind six :class:`LegDrives`: the emulator's physics without a bus.
+
+    ``constraints`` holds the legs' brake / ramp modes (all free at construction, the old
+    behaviour); ``leg_force_n`` is the total force each leg exerted over the last substep
+    (the drive's, plus the brake's or the ramp's share)."""
 
     def __init__(self, plant: Plant, drives: LegDrives | None = None) -> None:
         self.plant = plant
         self.drives = drives if drives is not None else LegDrives(plant.params.drive)
+        p = self.drives.params
+        self.constraints = LegConstraints(
+            brake_hold_n=p.brake_hold_n,
+            force_limit_n=p.force_limit_n,
+            quick_stop_decel_m_s2=p.quick_stop_decel_m_s2,
+            leg_count=self.drives.leg_count,
+        )
+        self.leg_force_n = self.drives.force_n.copy()
 
     def command(self, forces_n: ArrayLike) -> FloatArray:
         return self.drives.command(forces_n)
 
     def advance(self, dt_s: float) -> None:
         """Advance the plant by one control period under the held (lagged) command."""
-        if self.drives.params.force_lag_s == 0:
+        constrained = self.constraints.active
+        if self.drives.params.force_lag_s == 0 and not constrained:
             self.plant.step(self.drives.force_n, dt_s)
+            self.leg_force_n = self.drives.force_n
             return
         n = self.plant.substeps
         h = dt_s / n
-        saved = self.plant.substeps
-        self.plant.substeps = 1
+        plant = self.plant
+        saved = plant.substeps
+        plant.substeps = 1
         try:
             for _ in range(n):
-                self.plant.step(self.drives.advance(h), h)
+                f = self.drives.advance(h)
+                if constrained:
+                    f = self.constraints.forces(plant.dynamics, plant.pose, plant.twist, f, h)
+                plant.step(f, h)
+                if constrained:
+                    self.constraints.after_step(lambda: plant.leg_lengths)
+                self.leg_force_n = f
         finally:
-            self.plant.substeps = saved
+            plant.substeps = saved
 
     def feedback(self) -> tuple[FloatArray, FloatArray]:
         """The drives' measured leg positions and velocities."""

@@ -1,19 +1,62 @@
-"""The emulator node: six leg drives on a CAN bus around a :class:`DrivenPlant`.
+"""The emulator node: six CiA 402 leg drives on a CAN bus around a :class:`DrivenPlant`.
 
-Cycle (CiA 402 cyclic synchronous force mode): on SYNC k a drive
+Cycle (CiA 402 cyclic synchronous force mode). On SYNC k each drive
 
-1. applies the force command it received after SYNC k-1 (zero-order hold; a drive that got
-   none keeps its previous command, and the miss is counted),
-2. samples its leg and sends its feedback frame (position, velocity, status) for cycle k,
-3. (lock-step) the plant advances one control period under the applied forces.
+1. runs the ``on_cycle(k, node)`` hook (scheduled events: payload change, injected fault),
+2. completes a stopping ramp that ended during the last period (quick stop active -> switch on
+   disabled, fault reaction active -> fault),
+3. processes the controlword of the command it received after SYNC k-1 (the controlword of
+   the frame before is the ``previous`` of the fault-reset edge); a drive that got none keeps
+   its state and its previous force (zero-order hold), the miss is counted and reported in the
+   statusword's warning bit,
+4. checks its watchdogs and its stroke (in operation enabled only, see below),
+5. sets its leg's physics for the state (table in :mod:`plant_emulator.drive_state`): force
+   applied only in operation enabled with mode 10 (CST) once the brake-release time has passed;
+   in operation enabled with any other mode the force is 0 and the brake stays engaged;
+   brake engaged in every other state; the stopping ramp in quick stop / fault reaction,
+6. samples its leg and sends its feedback frame (position, velocity, statusword) for cycle k,
+7. then the plant advances one control period (lock-step).
 
-So a command sent in reply to SYNC k acts from SYNC k+1 on. Nothing here reads a clock: the
-plant advances exactly one period per SYNC, which makes lock-step runs bit-identical.
-The node owns no bus lifecycle: the caller creates the bus and closes it.
+So a command sent in reply to SYNC k acts from SYNC k+1 on: 0x06 after SYNC 0 reports
+"ready to switch on" at SYNC 1, 0x07 "switched on" at SYNC 2, 0x0F "operation enabled" at SYNC 3.
+
+Watchdogs (CiA 402 0x6007 "abort connection" style), in operation enabled:
+
+* ``drive.command_timeout_periods`` consecutive SYNCs without a valid command -> fault reaction
+  (or quick stop with ``drive.abort_connection = "quick_stop"``), EMCY 0x8250 (RPDO timeout),
+  error register generic | communication, reason 1;
+* ``drive.sync_timeout_periods`` consecutive periods without SYNC -> fault reaction, EMCY
+  0x8100, reason 2. A period without SYNC is seen two ways: a SYNC whose cycle counter jumps
+  by more than 1 (the node first integrates each missing period with the state machine it
+  would have had, then handles the SYNC), or :meth:`EmulatorNode.idle_period`, which a
+  wall-clock supervisor calls when a period passed without SYNC. ``on_cycle`` is not called
+  for a period without SYNC;
+* a leg outside ``[stroke_min_m, stroke_max_m]`` -> fault reaction, EMCY 0x8612, reason 4.
+
+An EMCY goes out when the drive detects the event; its cycle field is that period (mod 256).
+A fault reset (rising bit 7 in fault) sends an EMCY with error code 0 and error register 0.
+
+NMT: the first 'start remote node' completes the drives' boot (not ready to switch on ->
+switch on disabled) and is answered with one 'operational' heartbeat per drive; 'stop remote
+node' (0x02, node 0 or one of the legs) disables every drive (brake engaged, a faulted drive
+stays in fault), sends one 'stopped' heartbeat per drive and sets :attr:`stopped`: from then on
+the node answers no SYNC. The drives answer SYNC before the NMT start too (reporting "not
+ready to switch on"). :meth:`kill` makes the node a dead process: it ignores every frame and
+sends nothing.
+
+Bookkeeping: ``decoder.rejections`` counts frames the decoder refused per reason;
+``rejections_other`` counts frames refused before or after decoding by the node itself:
+``"not_subscribed"`` (an identifier the node does not listen to: a kernel filter would have
+dropped it) and ``"stopped"`` (a SYNC or command after the NMT stop).
+
+Nothing here reads a clock or draws an unseeded random number: the plant advances exactly one
+period per SYNC (or per missing period), which makes lock-step runs bit-identical. The node
+owns no bus lifecycle: the caller creates the bus and closes it.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable
 
@@ -21,23 +64,50 @@ import can
 import numpy as np
 
 from hil.errors import EncodeError
+from hil.protocol.cia402 import EmcyCode, EmcyReason, ErrorRegister, State, statusword
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
-from plant_emulator.drive import DrivenPlant
+from plant_emulator.brake import LegMode
+from plant_emulator.drive import DrivenPlant, FloatArray
+from plant_emulator.drive_state import RAMP_COMPLETE, RAMP_STATES, DriveStateMachine, Event
+from plant_emulator.errors import StateError
 
-STATUS_OPERATION_ENABLED = 0x27
-"""CiA 402 statusword low byte of 'operation enabled' (drive state machine comes with #7)."""
 NMT_START = 0x01
 """CANopen NMT command 'start remote node'."""
+NMT_STOP = 0x02
+"""CANopen NMT command 'stop remote node'."""
 NMT_OPERATIONAL = 0x05
 """CANopen heartbeat state 'operational'."""
+NMT_STOPPED = 0x04
+"""CANopen heartbeat state 'stopped'."""
 MODE_CST = 10
 """CiA 402 mode 'cyclic synchronous torque/force'."""
+CYCLE_MODULO = 65536
+"""The SYNC cycle counter wraps here (16 bits in the DBC)."""
 
 TruthHook = Callable[[int, float, np.ndarray, np.ndarray], None]
+FeedbackFilter = Callable[[int, FloatArray, FloatArray], tuple[FloatArray, FloatArray]]
+CycleHook = Callable[[int, "EmulatorNode"], None]
+
+_INJECTED_REGISTER: dict[int, int] = {
+    EmcyCode.OVER_CURRENT: ErrorRegister.GENERIC | ErrorRegister.CURRENT,
+    EmcyCode.DRIVE_TEMPERATURE: ErrorRegister.GENERIC | ErrorRegister.TEMPERATURE,
+}
+_COMM_REGISTER = int(ErrorRegister.GENERIC | ErrorRegister.COMMUNICATION)
+_STATUSWORD = {(s, w): statusword(s, warning=w) for s in State for w in (False, True)}
+
+
+def brake_release_periods(brake_release_s: float, period_s: float) -> int:
+    """Whole control periods the brake stays engaged after entering operation enabled (>= 1)."""
+    return max(1, math.ceil(brake_release_s / period_s - 1e-9))
 
 
 class EmulatorNode:
-    """Six emulated drives answering SYNC with feedback and applying force commands."""
+    """Six emulated CiA 402 drives answering SYNC with feedback and applying force commands.
+
+    ``auto_enable=True`` starts every drive in operation enabled (mode CST, brake released):
+    the behaviour before the drives had a state machine, for masters without the enable
+    handshake. The watchdogs are armed in that mode too.
+    """
 
     def __init__(
         self,
@@ -50,6 +120,9 @@ class EmulatorNode:
         legs: tuple[int, ...] = (1, 2, 3, 4, 5, 6),
         on_truth: TruthHook | None = None,
         heartbeat_due: Callable[[int, int], bool] | None = None,
+        feedback_filter: FeedbackFilter | None = None,
+        on_cycle: CycleHook | None = None,
+        auto_enable: bool = False,
     ) -> None:
         self.driven = driven
         self.bus = bus
@@ -60,78 +133,289 @@ class EmulatorNode:
         self.legs = legs
         self.on_truth = on_truth
         self.heartbeat_due = heartbeat_due  # (leg, cycle) -> send the heartbeat now
-        self.cycle = -1
+        self.feedback_filter = feedback_filter
+        self.on_cycle = on_cycle
+        self.cycle = -1  # cycle counter of the last SYNC handled
         self.sim_time_s = 0.0
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
         self._nmt_id = protocol.message(NMT).frame_id
         self.started = False
+        self.stopped = False
+        self.killed = False
         cmd_pattern = UNIT if fd else COMMAND
         self._cmd_ids = {
             protocol.message(cmd_pattern.format(leg=leg)).frame_id: leg for leg in legs
         }
-        self._pending: dict[int, float] = {}
-        self._applied = np.zeros(len(legs))
+        n = len(legs)
+        self._pending: dict[int, tuple[float, int, int]] = {}  # leg -> (force, cw, mode)
+        self._applied = np.zeros(n)
+        self._force_cmd = np.zeros(n)
+        dp = driven.drives.params
+        self._release_periods = brake_release_periods(dp.brake_release_s, period_s)
+        self._command_timeout = dp.command_timeout_periods
+        self._sync_timeout = dp.sync_timeout_periods
+        self._abort_quick_stop = dp.abort_connection == "quick_stop"
+        self._stroke = (driven.plant.params.stroke_min_m, driven.plant.params.stroke_max_m)
+        start = State.OPERATION_ENABLED if auto_enable else State.NOT_READY_TO_SWITCH_ON
+        self._drives = [DriveStateMachine(start) for _ in legs]
+        self._mode = [MODE_CST if auto_enable else 0] * n
+        self._enabled = [auto_enable] * n  # in operation enabled at the last period
+        self._release_left = [0] * n
+        self._ramp_ran = [False] * n  # the last period ran (or skipped) the stopping ramp
+        self._missed = [0] * n  # consecutive SYNCs without a command
+        self._warning = [False] * n
+        self._missed_syncs = 0  # consecutive periods without SYNC
+        self._emcy_counter = [0] * n
+        self._next_period: int | None = None  # period the plant is at (unwrapped)
+        self._now = 0  # period being processed (or the last one processed)
+        self._synced = False
+        self._fresh = True
+        if not auto_enable:
+            lengths = driven.plant.leg_lengths
+            for i in range(n):
+                driven.constraints.engage(i, float(lengths[i]))
         self.missing_commands: Counter[int] = Counter()
         self.rejected: list[str] = []
-        self.unexpected = 0
+        self.rejections_other: Counter[str] = Counter()
         self.frames_sent = 0
         self.encode_errors: list[str] = []
+        self.emcy_sent: list[tuple[int, int, int]] = []  # (period, leg, error code)
+
+    # --- read-only state -----------------------------------------------------------------
+    def drive_states(self) -> tuple[State, ...]:
+        """CiA 402 state of each drive (in ``legs`` order)."""
+        return tuple(d.state for d in self._drives)
+
+    def brake_engaged(self) -> tuple[bool, ...]:
+        """Whether each leg's holding brake is engaged now."""
+        return self.driven.constraints.braked()
+
+    @property
+    def period(self) -> int:
+        """The period the plant is at: the next SYNC is expected for it (unwrapped)."""
+        return 0 if self._next_period is None else self._next_period
 
     def can_filters(self) -> list[dict[str, int]]:
-        """Kernel receive filters: the SYNC and the legs' command frames only."""
+        """Kernel receive filters: NMT, the SYNC and the legs' command frames only."""
         ids = [self._nmt_id, self._sync_id, *self._cmd_ids]
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
+    # --- frames in -------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> None:
         """React to one received frame (never raises for a bad frame: it is counted)."""
+        if self.killed:
+            return
         frame_id = msg.arbitration_id
         if frame_id == self._nmt_id:
             self._on_nmt(msg)
             return
         if frame_id != self._sync_id and frame_id not in self._cmd_ids:
-            self.unexpected += 1  # not ours: a filter would have dropped it
+            self.rejections_other["not_subscribed"] += 1  # a filter would have dropped it
+            return
+        if self.stopped:
+            self.rejections_other["stopped"] += 1
             return
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
             if len(self.rejected) < 1000:
                 self.rejected.append(str(result))
             return
+        values = result.values
         if frame_id == self._sync_id:
-            self._on_sync(int(result.values["cycle_counter"]))
+            self._on_sync(int(values["cycle_counter"]))
         else:
-            self._pending[self._cmd_ids[frame_id]] = float(result.values["force_n"])
+            self._pending[self._cmd_ids[frame_id]] = (
+                float(values["force_n"]),
+                int(values["controlword"]),
+                int(values["mode"]),
+            )
 
     def _on_nmt(self, msg: can.Message) -> None:
-        """NMT start: answer the first one with one 'operational' heartbeat per drive."""
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
-            self.rejected.append(str(result))
+            if len(self.rejected) < 1000:
+                self.rejected.append(str(result))
             return
-        if self.started or result.values["command"] != NMT_START:
-            return
+        command = result.values["command"]
         if result.values["node_id"] not in (0, *self.legs):
             return
-        self.started = True
-        for leg in self.legs:
-            hb = self.protocol.encode_heartbeat(leg, state=NMT_OPERATIONAL)
-            hb.timestamp = 0.0
-            self.bus.send(hb)
-            self.frames_sent += 1
+        if command == NMT_START and not self.started and not self.stopped:
+            self.started = True
+            for d in self._drives:
+                d.event(Event.BOOT_COMPLETE)
+            self._heartbeats(NMT_OPERATIONAL, self.sim_time_s)
+        elif command == NMT_STOP and not self.stopped:
+            self.stopped = True
+            lengths = self.driven.plant.leg_lengths
+            for i, d in enumerate(self._drives):
+                if d.state is not State.FAULT:
+                    d.state = State.SWITCH_ON_DISABLED  # disabled by the NMT stop
+                self.driven.constraints.release(i)  # a ramp in progress ends: brake now
+                self.driven.constraints.engage(i, float(lengths[i]))
+            self._force_cmd[:] = 0.0
+            self.driven.command(self._force_cmd)
+            self._heartbeats(NMT_STOPPED, self.sim_time_s)
 
     def _on_sync(self, cycle: int) -> None:
-        for i, leg in enumerate(self.legs):
-            if leg in self._pending:
-                self._applied[i] = self._pending[leg]
-            elif self.cycle >= 0:
-                self.missing_commands[leg] += 1
-        self._pending.clear()
-        self.driven.command(self._applied)
+        if self._next_period is None:
+            self._next_period = cycle
+        else:
+            missing = (cycle - self._next_period) % CYCLE_MODULO
+            if missing < CYCLE_MODULO // 2:  # else an old SYNC: handled at the current period
+                for _ in range(missing):
+                    self._run_period(None)
         self.cycle = cycle
-        self.sim_time_s = cycle * self.period_s
+        self._run_period(cycle)
+
+    # --- supervisor and fault-injection hooks ----------------------------------------------
+    def idle_period(self) -> None:
+        """One period passed without SYNC (called by a wall-clock supervisor): advance the
+        plant one period, count the missing SYNC, send heartbeats / EMCY as due."""
+        if self.killed or self.stopped:
+            return
+        if self._next_period is None:
+            self._next_period = 0
+        self._run_period(None)
+
+    def inject_drive_fault(self, leg: int, code: EmcyCode) -> None:
+        """Put drive ``leg`` into fault reaction active with an EMCY (reason 3)."""
+        if leg not in self.legs:
+            raise StateError(f"inject_drive_fault: leg {leg!r} is not one of {self.legs}")
+        if self.killed or self.stopped:  # a dead or NMT-stopped node sends no EMCY
+            return
+        i = self.legs.index(leg)
+        register = _INJECTED_REGISTER.get(
+            int(code), ErrorRegister.GENERIC | ErrorRegister.MANUFACTURER
+        )
+        self._drives[i].event(Event.FAULT)
+        self._emcy(i, int(code), int(register), EmcyReason.INJECTED_FAULT)
+
+    def kill(self) -> None:
+        """From now on ignore every frame and send nothing (a killed process)."""
+        self.killed = True
+
+    # --- one period --------------------------------------------------------------------------
+    def _run_period(self, cycle: int | None) -> None:
+        """One control period; ``cycle`` is the SYNC's counter, ``None`` if no SYNC came."""
+        period = self.period
+        self._now = period
+        self.sim_time_s = period * self.period_s
+        sync = cycle is not None
+        if sync and self.on_cycle is not None:
+            self.on_cycle(cycle, self)  # type: ignore[arg-type]
+        drives = self._drives
+        constraints = self.driven.constraints
+        for i, d in enumerate(drives):  # stopping ramps that ended during the last period
+            ended = constraints.mode(i) is LegMode.BRAKED
+            if self._ramp_ran[i] and d.state in RAMP_STATES and ended:
+                d.event(RAMP_COMPLETE[d.state])
+        if sync:
+            self._missed_syncs = 0
+            self._commands()
+        else:
+            self._missed_syncs += 1
+            self._warning = [False] * len(drives)
+        plant = self.driven.plant
+        lengths = plant.leg_lengths
+        rates = plant.leg_velocities
+        if self._fresh:  # the brakes engaged at construction grip where the legs are now
+            self._fresh = False
+            braked = np.array(constraints.braked(), dtype=bool)
+            constraints.lock_length_m[braked] = lengths[braked]
+        self._watchdogs(sync, lengths)
+        self._physics(lengths, rates)
+        if sync:
+            self._feedback(cycle, lengths, rates)  # type: ignore[arg-type]
+        if self.heartbeat_due is not None:
+            beat = cycle if sync else period % CYCLE_MODULO
+            for leg in self.legs:
+                if self.heartbeat_due(leg, beat):  # type: ignore[arg-type]
+                    self._heartbeat(leg, NMT_OPERATIONAL, self.sim_time_s)
+        self._synced = self._synced or sync
+        self.driven.advance(self.period_s)
+        self._next_period = period + 1
+
+    def _commands(self) -> None:
+        pending = self._pending
+        for i, leg in enumerate(self.legs):
+            d = self._drives[i]
+            cmd = pending.get(leg)
+            if cmd is None:
+                self._warning[i] = self._synced
+                if self._synced:
+                    self.missing_commands[leg] += 1
+                    self._missed[i] += 1
+                continue
+            self._warning[i] = False
+            self._missed[i] = 0
+            force, controlword, mode = cmd
+            self._applied[i] = force
+            self._mode[i] = mode
+            was = d.state
+            d.controlword(controlword)
+            if was is State.FAULT and d.state is State.SWITCH_ON_DISABLED:
+                self._emcy(i, EmcyCode.NO_ERROR, 0, EmcyReason.NONE)  # error reset
+        pending.clear()
+
+    def _watchdogs(self, sync: bool, lengths: FloatArray) -> None:
+        lo, hi = self._stroke
+        for i, d in enumerate(self._drives):
+            if d.state is not State.OPERATION_ENABLED:
+                continue
+            if sync and self._missed[i] >= self._command_timeout:
+                d.event(Event.ABORT_QUICK_STOP if self._abort_quick_stop else Event.FAULT)
+                self._emcy(i, EmcyCode.RPDO_TIMEOUT, _COMM_REGISTER, EmcyReason.COMMAND_TIMEOUT)
+            elif self._missed_syncs >= self._sync_timeout:
+                d.event(Event.FAULT)
+                self._emcy(i, EmcyCode.COMMUNICATION, _COMM_REGISTER, EmcyReason.SYNC_TIMEOUT)
+            elif not lo <= lengths[i] <= hi:
+                d.event(Event.FAULT)
+                self._emcy(
+                    i,
+                    EmcyCode.REFERENCE_LIMIT,
+                    int(ErrorRegister.GENERIC | ErrorRegister.PROFILE),
+                    EmcyReason.STROKE_LIMIT,
+                )
+
+    def _physics(self, lengths: FloatArray, rates: FloatArray) -> None:
+        """Force command and brake / ramp of each leg for the state it is in."""
+        constraints = self.driven.constraints
+        force = self._force_cmd
+        for i, d in enumerate(self._drives):
+            state = d.state
+            if state is State.OPERATION_ENABLED:
+                if not self._enabled[i]:
+                    self._enabled[i] = True
+                    self._release_left[i] = self._release_periods
+                if self._mode[i] == MODE_CST:
+                    force[i] = self._applied[i]
+                    if self._release_left[i] > 0:
+                        self._release_left[i] -= 1
+                        constraints.engage(i, float(lengths[i]))
+                    elif constraints.active and constraints.mode(i) is not LegMode.FREE:
+                        constraints.release(i)
+                else:  # not a force mode: no force, brake on, released again only after CST
+                    force[i] = 0.0
+                    self._release_left[i] = self._release_periods
+                    constraints.engage(i, float(lengths[i]))
+                continue
+            self._enabled[i] = False
+            force[i] = 0.0
+            ramp = state in RAMP_STATES
+            self._ramp_ran[i] = ramp  # reported for one SYNC at least, then completed
+            if ramp:
+                constraints.start_ramp(i, float(rates[i]))  # no-op if braked or ramping
+            else:
+                constraints.engage(i, float(lengths[i]))
+        self.driven.command(force)
+
+    def _feedback(self, cycle: int, lengths: FloatArray, rates: FloatArray) -> None:
         plant = self.driven.plant
         if self.on_truth is not None:
             self.on_truth(cycle, self.sim_time_s, plant.pose, self.driven.drives.force_n.copy())
-        pos, vel = self.driven.feedback()
+        pos, vel = self.driven.drives.measure(lengths, rates)
+        if self.feedback_filter is not None:
+            pos, vel = self.feedback_filter(cycle, pos, vel)
         counter = cycle % 16
         for i, leg in enumerate(self.legs):
             try:
@@ -139,21 +423,40 @@ class EmulatorNode:
                     leg,
                     position_m=float(pos[i]),
                     velocity_m_s=float(vel[i]),
-                    status=STATUS_OPERATION_ENABLED,
+                    status=_STATUSWORD[self._drives[i].state, self._warning[i]],
                     counter=counter,
                     fd=self.fd,
                 )
             except EncodeError as exc:  # leg beyond what the wire carries: counted, not sent
                 self.encode_errors.append(f"cycle {cycle}: {exc}")
                 continue
-            msg.timestamp = self.sim_time_s
-            self.bus.send(msg)
-            self.frames_sent += 1
-        if self.heartbeat_due is not None:
-            for leg in self.legs:
-                if self.heartbeat_due(leg, cycle):
-                    hb = self.protocol.encode_heartbeat(leg, state=NMT_OPERATIONAL)
-                    hb.timestamp = self.sim_time_s
-                    self.bus.send(hb)
-                    self.frames_sent += 1
-        self.driven.advance(self.period_s)
+            self._send(msg, self.sim_time_s)
+
+    # --- frames out -------------------------------------------------------------------------
+    def _send(self, msg: can.Message, timestamp: float) -> None:
+        msg.timestamp = timestamp
+        self.bus.send(msg)
+        self.frames_sent += 1
+
+    def _heartbeat(self, leg: int, state: int, timestamp: float) -> None:
+        self._send(self.protocol.encode_heartbeat(leg, state=state), timestamp)
+
+    def _heartbeats(self, state: int, timestamp: float) -> None:
+        for leg in self.legs:
+            self._heartbeat(leg, state, timestamp)
+
+    def _emcy(self, i: int, code: int, register: int, reason: int) -> None:
+        leg = self.legs[i]
+        period = self._now
+        msg = self.protocol.encode_emcy(
+            leg,
+            error_code=int(code),
+            error_register=register,
+            drive_status=statusword(self._drives[i].state, warning=self._warning[i]),
+            reason=int(reason),
+            cycle=period,
+            counter=self._emcy_counter[i],
+        )
+        self._emcy_counter[i] = (self._emcy_counter[i] + 1) % 16
+        self.emcy_sent.append((period, leg, int(code)))
+        self._send(msg, period * self.period_s)

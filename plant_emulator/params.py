@@ -3,6 +3,12 @@
 One TOML file is the single source of truth for a platform (geometry, masses, inertias, stroke,
 drive limits, gravity). :func:`load_params` refuses a file with an unknown key, a wrong type or an
 out-of-range value, naming the field, the value and the limit.
+
+``[drive]`` holds the drive model (force limit, lag, measurement) and the CiA 402 behaviour of the
+emulated drives: holding brake (engaged in every state but operation enabled; ``brake_hold_n``,
+``brake_release_s``), the quick-stop / fault-reaction ramp (``quick_stop_decel_m_s2``) and the
+watchdogs of operation enabled (``command_timeout_periods``, ``sync_timeout_periods``,
+``abort_connection``). Those six keys are optional (defaults in :class:`DriveParams`).
 """
 
 from __future__ import annotations
@@ -39,8 +45,16 @@ class LegBody:
     com_from_joint_m: float
 
 
+ABORT_CONNECTION_OPTIONS: tuple[str, ...] = ("fault", "quick_stop")
+"""What a drive does when its command or SYNC watchdog trips (CiA 402 0x6007 style)."""
+
+
 @dataclass(frozen=True)
 class DriveParams:
+    """The drive model (:mod:`plant_emulator.drive`) and the CiA 402 drive behaviour
+    (:mod:`plant_emulator.drive_state`, :mod:`plant_emulator.brake`). The fields after
+    ``noise_seed`` are optional in the file; their defaults are the values below."""
+
     force_limit_n: float
     force_lag_s: float
     position_resolution_m: float
@@ -48,6 +62,12 @@ class DriveParams:
     position_noise_m: float
     velocity_noise_m_s: float
     noise_seed: int
+    brake_hold_n: float = 20000.0  # holding brake: largest force it holds before it slips
+    brake_release_s: float = 0.002  # brake stays engaged this long after entering OE
+    quick_stop_decel_m_s2: float = 2.0  # leg deceleration of the quick stop / fault reaction
+    command_timeout_periods: int = 3  # consecutive SYNCs without a command -> abort
+    sync_timeout_periods: int = 2  # consecutive periods without SYNC -> fault
+    abort_connection: str = "fault"  # "fault" or "quick_stop" on a command timeout
 
 
 @dataclass(frozen=True)
@@ -90,8 +110,26 @@ _SCHEMA: dict[str, Any] = {
         "position_noise_m": float,
         "velocity_noise_m_s": float,
         "noise_seed": int,
+        "brake_hold_n": float,
+        "brake_release_s": float,
+        "quick_stop_decel_m_s2": float,
+        "command_timeout_periods": int,
+        "sync_timeout_periods": int,
+        "abort_connection": str,
     },
 }
+# Keys that may be left out: the default is the dataclass field's (files written before the
+# CiA 402 drive behaviour keep loading).
+_OPTIONAL: frozenset[str] = frozenset(
+    {
+        "drive.brake_hold_n",
+        "drive.brake_release_s",
+        "drive.quick_stop_decel_m_s2",
+        "drive.command_timeout_periods",
+        "drive.sync_timeout_periods",
+        "drive.abort_connection",
+    }
+)
 
 
 def _fail(field: str, value: object, limit: str) -> ParameterError:
@@ -106,6 +144,8 @@ def _check_types(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> N
     for key, kind in schema.items():
         field = f"{prefix}{key}"
         if key not in data:
+            if field in _OPTIONAL:
+                continue
             raise ParameterError(f"parameter '{field}': missing (required)")
         value = data[key]
         if isinstance(kind, dict):
@@ -163,6 +203,34 @@ def _leg_body(field: str, table: dict[str, Any]) -> LegBody:
         raise _fail(f"{field}.inertia_kg_m2", inertia.tolist(), "violates the triangle inequality")
     com = _positive(f"{field}.com_from_joint_m", table["com_from_joint_m"], allow_zero=True)
     return LegBody(mass, ixx, izz, com)
+
+
+def _drive_behaviour(d: dict[str, Any]) -> dict[str, Any]:
+    """The optional CiA 402 behaviour keys of ``[drive]`` (present ones validated)."""
+    out: dict[str, Any] = {}
+    if "brake_hold_n" in d:
+        out["brake_hold_n"] = _positive("drive.brake_hold_n", d["brake_hold_n"])
+    if "brake_release_s" in d:
+        out["brake_release_s"] = _positive(
+            "drive.brake_release_s", d["brake_release_s"], allow_zero=True
+        )
+    if "quick_stop_decel_m_s2" in d:
+        out["quick_stop_decel_m_s2"] = _positive(
+            "drive.quick_stop_decel_m_s2", d["quick_stop_decel_m_s2"]
+        )
+    for key in ("command_timeout_periods", "sync_timeout_periods"):
+        if key in d:
+            if d[key] < 1:
+                raise _fail(f"drive.{key}", d[key], "is below the limit 1 (must be >= 1)")
+            out[key] = int(d[key])
+    if "abort_connection" in d:
+        value = d["abort_connection"]
+        if value not in ABORT_CONNECTION_OPTIONS:
+            raise _fail(
+                "drive.abort_connection", value, f"is not one of {list(ABORT_CONNECTION_OPTIONS)}"
+            )
+        out["abort_connection"] = value
+    return out
 
 
 def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> PlatformParams:
@@ -227,6 +295,7 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
             "drive.velocity_noise_m_s", d["velocity_noise_m_s"], allow_zero=True
         ),
         noise_seed=int(d["noise_seed"]),
+        **_drive_behaviour(d),
     )
     return PlatformParams(
         name=data["name"],

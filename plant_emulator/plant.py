@@ -11,6 +11,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Literal
@@ -152,6 +153,47 @@ class Plant:
     def equilibrium_forces(self) -> FloatArray:
         """Leg forces that hold the current pose at rest (``J^T f = h(x, 0)``)."""
         return self.dynamics.inverse_dynamics(self._pose, np.zeros(6), np.zeros(6))
+
+    def set_payload(self, mass_kg: float, *, scale_inertia: bool = True) -> None:
+        """Change the platform mass mid-run (a payload picked up or dropped), keeping pose and
+        twist; the platform inertia scales with the mass ratio if ``scale_inertia`` (same shape
+        of body, same centre of mass). The leg bodies and the geometry are unchanged."""
+        if (
+            isinstance(mass_kg, bool)
+            or not isinstance(mass_kg, int | float)
+            or not math.isfinite(mass_kg)
+            or mass_kg <= 0
+        ):
+            raise ParameterError(
+                f"parameter 'platform.mass_kg': value {mass_kg!r} must be a finite number > 0"
+            )
+        if not isinstance(scale_inertia, bool):
+            raise ParameterError(
+                f"parameter 'scale_inertia': value {scale_inertia!r} must be true or false"
+            )
+        old = self.params
+        ratio = float(mass_kg) / old.platform_mass_kg
+        inertia = np.array(old.platform_inertia_kg_m2, dtype=float)
+        params = dataclasses.replace(
+            old,
+            platform_mass_kg=float(mass_kg),
+            platform_inertia_kg_m2=inertia * ratio if scale_inertia else inertia,
+        )
+        dynamics = Dynamics(params)
+        d = dynamics
+        self._kernel_args = (
+            d.base,
+            d.top,
+            d.g,
+            d.m_p,
+            d.inertia_body,
+            d.m_l,
+            d.m_u,
+            d.d_l,
+            d.d_u,
+            d.c0,
+        )
+        self.params, self.dynamics = params, dynamics
 
     # --- stepping --------------------------------------------------------------------------
     def step(self, forces_n: ArrayLike, dt_s: float) -> None:

@@ -18,6 +18,7 @@ from hil.controllers import (
 )
 from hil.controllers.regressor import true_parameters
 from hil.lockstep import LoopConfig, RunResult, run_lockstep
+from hil.monitor import LOSSY_BUS
 from hil.protocol.codec import Protocol
 from hil.trajectory import JointTrajectory, paper_trajectory
 from plant_emulator.kinematics import Kinematics
@@ -127,7 +128,13 @@ def test_node_hands_every_legs_feedback_to_an_all_feedback_unit(params: Platform
 
 def test_lost_frames_use_held_values_and_are_counted() -> None:
     run = run_lockstep(
-        LoopConfig(controller="as", duration_s=0.3, frame_loss=0.01, frame_loss_seed=3)
+        LoopConfig(
+            controller="as",
+            duration_s=0.3,
+            frame_loss=0.01,
+            frame_loss_seed=3,
+            monitor=LOSSY_BUS,
+        )
     )
     assert run.stats["frames_dropped"] > 10
     assert sum(run.stats["ports_others_feedback_missing"].values()) > 0

@@ -164,7 +164,7 @@ def test_typed_encoders_follow_signal_names_not_dbc_order(tmp_path: Path) -> Non
     )
     path = tmp_path / "moved.dbc"
     path.write_text(moved, encoding="ascii")
-    other = Protocol.load(path)
+    other = Protocol.load(path, check_contract=False)
     layout = other.message("FEEDBACK_1")
     assert layout.signal_names == ("alive_counter", "position_m", "velocity_m_s", "status")
     msg = other.encode_feedback(1, position_m=3.3, velocity_m_s=-1.25, status=0x27, counter=2)

@@ -20,6 +20,7 @@ from hil.lockstep import (
     run_lockstep,
 )
 from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown
+from hil.monitor import LOSSY_BUS
 from plant_emulator.errors import ParameterError
 from plant_emulator.params import PlatformParams
 
@@ -113,7 +114,9 @@ def test_noise_override_and_unknown_keys(params: PlatformParams) -> None:
 
 @pytest.fixture(scope="module")
 def lossy() -> RunResult:
-    return run_lockstep(LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=1))
+    return run_lockstep(
+        LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=1, monitor=LOSSY_BUS)
+    )
 
 
 def test_frame_loss_is_counted_and_the_run_completes(lossy: RunResult) -> None:
@@ -136,9 +139,13 @@ def test_frame_loss_is_counted_and_the_run_completes(lossy: RunResult) -> None:
 
 
 def test_frame_loss_is_seeded(lossy: RunResult) -> None:
-    again = run_lockstep(LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=1))
+    again = run_lockstep(
+        LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=1, monitor=LOSSY_BUS)
+    )
     assert again.frames == lossy.frames
-    other = run_lockstep(LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=2))
+    other = run_lockstep(
+        LoopConfig(duration_s=1.2, frame_loss=1e-3, frame_loss_seed=2, monitor=LOSSY_BUS)
+    )
     assert other.stats["frames_dropped_by_message"] != lossy.stats["frames_dropped_by_message"]
     lossless = run_lockstep(LoopConfig(duration_s=0.1))
     assert "frames_dropped" not in lossless.stats

@@ -86,3 +86,58 @@ def test_unreadable_or_invalid_file_names_the_file(tmp_path: Path) -> None:
     bad.write_text("this is [ not toml")
     with pytest.raises(ParameterError, match="not valid TOML"):
         load_params(bad)
+
+
+_DRIVE_BEHAVIOUR = {
+    "brake_hold_n": 20000.0,
+    "brake_release_s": 0.002,
+    "quick_stop_decel_m_s2": 2.0,
+    "command_timeout_periods": 3,
+    "sync_timeout_periods": 2,
+    "abort_connection": "fault",
+}
+
+
+def test_drive_behaviour_keys_are_in_the_shipped_file() -> None:
+    raw = _raw()["drive"]
+    drive = load_params().drive
+    for key, default in _DRIVE_BEHAVIOUR.items():
+        assert raw[key] == default, key
+        assert getattr(drive, key) == default, key
+
+
+def test_drive_behaviour_keys_are_optional_with_their_defaults() -> None:
+    data = copy.deepcopy(_raw())
+    for key in _DRIVE_BEHAVIOUR:
+        data["drive"].pop(key)
+    data["drive"]["brake_hold_n"] = 1234.5  # one given, the others default
+    drive = params_from_dict(data).drive
+    assert drive.brake_hold_n == 1234.5
+    for key, default in _DRIVE_BEHAVIOUR.items():
+        if key != "brake_hold_n":
+            assert getattr(drive, key) == default, key
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "fragments"),
+    [
+        ("brake_hold_n", 0.0, ("> 0",)),
+        ("brake_hold_n", "strong", ("'strong'", "number")),
+        ("brake_release_s", -0.001, ("-0.001", ">= 0")),
+        ("quick_stop_decel_m_s2", -2.0, ("-2.0", "> 0")),
+        ("command_timeout_periods", 0, ("0", "limit 1")),
+        ("command_timeout_periods", 2.5, ("2.5", "integer")),
+        ("sync_timeout_periods", True, ("True", "integer")),
+        ("sync_timeout_periods", -1, ("-1", "limit 1")),
+        ("abort_connection", "halt", ("'halt'", "fault", "quick_stop")),
+        ("abort_connection", 1, ("1", "string")),
+    ],
+)
+def test_bad_drive_behaviour_values_are_refused(
+    key: str, value: object, fragments: tuple[str, ...]
+) -> None:
+    _refused(lambda d: d["drive"].update({key: value}), f"drive.{key}", *fragments)
+
+
+def test_unknown_drive_key_is_still_refused() -> None:
+    _refused(lambda d: d["drive"].update(brake_hold=1.0), "drive.brake_hold", "not a known key")

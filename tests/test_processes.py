@@ -123,7 +123,14 @@ def test_realtime_master_statistics_are_consistent() -> None:
     t.join(30)
     assert not errors, errors
     rt = stats.extra["realtime"]
-    assert rt["cycles_run"] + rt["cycles_skipped"] == cycles
+    # every SYNC cycle of the run (handshake, trajectory, stop) was run or skipped
+    assert rt["cycles_run"] + rt["cycles_skipped"] == stats.cycles
+    life = stats.extra["lifecycle"]
+    assert life[0]["to"] == "active" and life[-1]["to"] in ("inactive", "fault")
+    if life[-1]["to"] == "inactive":  # a quiet machine: the whole trajectory, then the stop
+        assert stats.cycles > cycles and life[-2]["reason"] == "end of run"
+    else:  # overruns on a loaded machine: skipped SYNCs trip the monitor or the drives
+        assert any(r in life[1]["reason"] for r in ("sync_overrun", "feedback", "EMCY"))
     assert rt["policy"].startswith("skip")
     assert set(rt["legs"]) == {1, 2, 3, 4, 5, 6}
     assert stats.extra["transmit"]["policy"] == "drop"

@@ -360,7 +360,10 @@ class AsUnit(LegUnit):
         first = self._t_last_s == -math.inf
         periods = 1 if first else max(1, round((self._t_pending_s - self._t_last_s) / dt))
         consecutive = periods == 1
-        if not (self._fresh.all() and consecutive):
+        if first or not (self._fresh.all() and consecutive):
+            # first cycle: the intervals before it had the enable handshake's force 0 with the
+            # holding brakes engaged (released one or two periods after enable, see
+            # plant_emulator.drive_state): forces and motion there do not follow the model
             self._quiet = PREDICTION_HOLDOFF_CYCLES
         # the forces over [t_{k-1}, t_k] (F_{k-1}) and over [t_k, t_k+1] (F_k)
         force_prev = self._force_now

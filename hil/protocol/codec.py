@@ -185,14 +185,20 @@ class Protocol:
         self._typed: dict[tuple[str, int | None], tuple[MessageCodec, Packer]] = {}
 
     @classmethod
-    def load(cls, path: str | Path | None = None) -> Protocol:
-        """Load and check a DBC; ``None``: the shipped one, parsed once and cached."""
+    def load(cls, path: str | Path | None = None, *, check_contract: bool = True) -> Protocol:
+        """Load and check a DBC; ``None``: the shipped one, parsed and checked once, cached.
+
+        The DBC must match the protocol contract ``dbc/contract.json``
+        (:func:`hil.protocol.contract.check_contract`): a changed wire format is refused with a
+        :class:`ProtocolError`. ``check_contract=False`` skips that (the contract generator, and
+        tests of the codec on deliberately modified DBCs); ``path=None`` is always checked.
+        """
         if path is None:
             return _default_protocol()
-        return cls._load(Path(path))
+        return cls._load(Path(path), check_contract=check_contract)
 
     @classmethod
-    def _load(cls, path: Path) -> Protocol:
+    def _load(cls, path: Path, *, check_contract: bool = True) -> Protocol:
         try:
             database = cantools.database.load_file(str(path), strict=True)
         except OSError as exc:
@@ -201,7 +207,12 @@ class Protocol:
             raise ProtocolError(f"DBC '{path}': not a valid DBC ({exc})") from exc
         if not isinstance(database, cdb.Database):
             raise ProtocolError(f"DBC '{path}': not a CAN database")
-        return cls(database, source=str(path))
+        protocol = cls(database, source=str(path))
+        if check_contract:
+            from hil.protocol.contract import check_contract as check  # imports this module
+
+            check(protocol)
+        return protocol
 
     # --- lookup ------------------------------------------------------------------------------
     @property

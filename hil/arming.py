@@ -1,0 +1,125 @@
+"""Arming interlock: refuse to command a bus that may reach real drives unless armed.
+
+A bus is *safe* (no real drive can receive a frame) when it is
+
+* python-can's ``virtual`` interface (in-process, no hardware, no socket), or
+* ``socketcan`` on a virtual CAN device: a ``vcan`` (or ``vxcan`` tunnel) network device.
+
+Anything else -- ``socketcan`` on ``can0``, ``pcan``, ``kvaser``, ``ixxat``, ``slcan``,
+``gs_usb``, ``udp_multicast``, ... -- is refused with :class:`~hil.errors.ConfigError` unless
+the operator passed :data:`ARM_OPTION`.
+
+How a SocketCAN channel is recognised as virtual (both must hold; fail closed otherwise):
+
+1. sysfs: ``<sysfs_root>/class/net/<channel>/`` exists, its ``type`` is ``280``
+   (``ARPHRD_CAN``) and it has **no** ``device`` link (a hardware CAN controller, on PCI, USB
+   or SPI, has one pointing at its parent device);
+2. the link kind that ``ip -d -j link show dev <channel>`` reports is ``vcan`` or ``vxcan``.
+   Step 2 is needed because a serial-line adapter (``slcan``) is a real bus whose network
+   device has no parent device in sysfs either. If ``ip`` cannot answer, the channel is
+   refused (pass :data:`ARM_OPTION`).
+
+:func:`check_arming` is a pure function of its arguments: the sysfs root and the link-kind
+lookup are parameters, so tests run it on a fake tree.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+
+from hil.errors import ConfigError
+
+ARM_OPTION = "--arm"
+ARPHRD_CAN = 280
+VIRTUAL_INTERFACES = frozenset({"virtual"})
+VIRTUAL_LINK_KINDS = frozenset({"vcan", "vxcan"})
+IP_TIMEOUT_S = 2.0
+
+LinkKind = Callable[[str], str | None]
+
+
+def ip_link_kind(channel: str) -> str | None:
+    """Link kind of a network device from ``ip -d -j link show dev <channel>`` (e.g. "vcan");
+    ``None`` if ``ip`` is missing, fails, or reports no kind (a plain hardware device)."""
+    ip = shutil.which("ip")
+    if ip is None:
+        return None
+    try:
+        done = subprocess.run(
+            [ip, "-d", "-j", "link", "show", "dev", channel],
+            capture_output=True,
+            text=True,
+            timeout=IP_TIMEOUT_S,
+            check=False,
+        )
+        links = json.loads(done.stdout) if done.returncode == 0 else []
+    except (OSError, subprocess.TimeoutExpired, ValueError):
+        return None
+    for link in links if isinstance(links, list) else []:
+        info = link.get("linkinfo") if isinstance(link, dict) else None
+        kind = info.get("info_kind") if isinstance(info, dict) else None
+        if isinstance(kind, str):
+            return kind
+    return None
+
+
+def _sysfs_verdict(channel: str, sysfs_root: str | Path) -> str | None:
+    """``None`` if sysfs shows a virtual CAN device, else why not."""
+    net = Path(sysfs_root) / "class" / "net" / channel
+    if not net.is_dir():
+        return f"there is no network device {net}"
+    try:
+        kind = int((net / "type").read_text(encoding="ascii").strip())
+    except (OSError, ValueError):
+        return f"{net / 'type'} cannot be read"
+    if kind != ARPHRD_CAN:
+        return f"{net} is not a CAN device (type {kind}, CAN is {ARPHRD_CAN})"
+    device = net / "device"
+    if os.path.lexists(device):
+        target = os.readlink(device) if device.is_symlink() else str(device)
+        return f"it is a hardware CAN device ({device} -> {target})"
+    return None
+
+
+def check_arming(
+    interface: str,
+    channel: str | None,
+    *,
+    armed: bool,
+    sysfs_root: str | Path = "/sys",
+    link_kind: LinkKind = ip_link_kind,
+) -> None:
+    """Raise :class:`ConfigError` unless the bus is virtual or ``armed`` is True.
+
+    ``sysfs_root`` and ``link_kind`` (channel -> link kind or ``None``) are the two sources
+    of facts about a SocketCAN channel; tests pass a fake tree and a fake lookup.
+    """
+    if armed or interface.lower() in VIRTUAL_INTERFACES:
+        return
+    bus = f"interface {interface!r} channel {channel!r}"
+    refuse = (
+        "frames sent on it would command real drives; pass "
+        f"{ARM_OPTION} to run on real hardware (with the rig cleared and its emergency stop "
+        "at hand)"
+    )
+    if interface.lower() != "socketcan":
+        raise ConfigError(
+            f"bus: {bus} is not a virtual bus (only python-can 'virtual' and 'socketcan' on a "
+            f"vcan device are): {refuse}"
+        )
+    if not channel:
+        raise ConfigError(f"bus: {bus}: SocketCAN needs a channel such as vcan0; {refuse}")
+    why = _sysfs_verdict(channel, sysfs_root)
+    if why is None:
+        kind = link_kind(channel)
+        if kind is None:
+            why = "`ip -d link show` could not confirm it is a vcan device"
+        elif kind not in VIRTUAL_LINK_KINDS:
+            why = f"`ip -d link show` reports link kind {kind!r}, not vcan"
+    if why is not None:
+        raise ConfigError(f"bus: {bus} is not a virtual CAN device ({why}): {refuse}")

@@ -1,0 +1,308 @@
+"""Per-cycle monitoring of the controller node: each check has a threshold and a reaction.
+
+Every check runs every cycle on what the node decoded from the bus and what its control law
+produced; a check that trips returns a :class:`Trip` and the node applies its reaction:
+
+* ``warn`` -- logged and counted, the run goes on;
+* ``safe_stop`` (the default) -- controlled deceleration to hold, then quick stop and brake
+  (:mod:`hil.safe_stop`);
+* ``quick_stop`` -- quick stop at once: the drives decelerate on their own quick-stop ramp
+  and brake (for a control law that can no longer be trusted).
+
+The checks, their thresholds (``[monitor]`` keys, defaults in :data:`SCHEMA`) and what trips:
+
+=====================  ====================================================================
+feedback_timeout       a leg's feedback missing or late for ``cycles`` consecutive cycles
+counter_jump           ``count`` alive-counter jumps (frames lost, accepted or rejected) in
+                       ``window_cycles``
+stale                  ``count`` stale frames (repeats, replays, duplicates) in the window
+crc_failure            ``count`` CRC failures in ``window_cycles``
+stroke                 a measured leg length beyond the stroke less ``margin_m``
+velocity               a measured leg speed above ``limit_m_s``
+force                  the law's force beyond the drive limit for ``cycles`` consecutive cycles
+tracking               |q - q^d| above ``limit_m``
+sensor                 |dq - (v_k-1 + v_k)/2 T| above ``tolerance_m`` for ``cycles`` cycles
+                       (a stuck or noisy sensor: position and velocity disagree)
+non_finite             NaN or inf anywhere in the control law, or the law raised
+gains                  an adaptive gain of eq. (22) beyond its bound
+sync_overrun           ``count`` SYNC overruns (realtime master) in ``window_cycles``
+drive                  a drive left operation enabled on its own, or sent an EMCY
+enable                 the enable handshake not complete after ``timeout_cycles``
+=====================  ====================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from hil.schema import Field, validate
+
+REACTIONS = ("warn", "safe_stop", "quick_stop")
+
+
+def _reaction(default: str = "safe_stop") -> Field:
+    return Field(str, default, choices=REACTIONS, doc="what a trip does")
+
+
+def _window(count: int, doc: str) -> dict[str, Field]:
+    return {
+        "count": Field(int, count, minimum=1, doc=doc),
+        "window_cycles": Field(int, 1000, minimum=1, doc="sliding window, cycles"),
+        "reaction": _reaction(),
+    }
+
+
+SCHEMA: dict[str, Any] = {
+    "feedback_timeout": {
+        "cycles": Field(int, 3, minimum=1, doc="consecutive cycles without valid feedback"),
+        "reaction": _reaction(),
+    },
+    "counter_jump": _window(3, "alive-counter jumps in the window"),
+    "stale": {
+        **_window(50, "stale (repeated/replayed) frames in the window"),
+        "reaction": _reaction("warn"),
+    },
+    "crc_failure": _window(3, "CRC failures in the window"),
+    "stroke": {
+        "margin_m": Field(float, 0.02, minimum=0.0, doc="kept clear of each stroke end, m"),
+        "reaction": _reaction(),
+    },
+    "velocity": {
+        "limit_m_s": Field(float, 1.0, minimum=0.0, exclusive_minimum=True, doc="m/s"),
+        "reaction": _reaction(),
+    },
+    "force": {
+        "cycles": Field(int, 20, minimum=1, doc="consecutive cycles at the drive's force limit"),
+        "reaction": _reaction(),
+    },
+    "tracking": {
+        "limit_m": Field(float, 0.05, minimum=0.0, exclusive_minimum=True, doc="|q - q^d|, m"),
+        "reaction": _reaction(),
+    },
+    "sensor": {
+        "tolerance_m": Field(float, 5e-5, minimum=0.0, exclusive_minimum=True, doc="m"),
+        "cycles": Field(int, 3, minimum=1, doc="consecutive inconsistent cycles"),
+        "reaction": _reaction(),
+    },
+    "non_finite": {"reaction": _reaction("quick_stop")},
+    "gains": {
+        "K_r_hat_max": Field(float, 5.0e5, minimum=0.0, exclusive_minimum=True, doc="N s/m"),
+        "D_M_hat_max": Field(float, 10.0, minimum=0.0, exclusive_minimum=True, doc="kg"),
+        "D_C_hat_max": Field(float, 10.0, minimum=0.0, exclusive_minimum=True, doc="kg/s"),
+        "D_G_hat_max": Field(float, 2000.0, minimum=0.0, exclusive_minimum=True, doc="N"),
+        "every_cycles": Field(int, 1, minimum=1, doc="check the gains every N cycles"),
+        "reaction": _reaction(),
+    },
+    "sync_overrun": _window(5, "SYNC overruns in the window"),
+    "drive": {"reaction": _reaction()},
+    "enable": {"timeout_cycles": Field(int, 200, minimum=1, doc="cycles to operation enabled")},
+}
+GAIN_BOUNDS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
+LOSSY_BUS: dict[str, Any] = {"counter_jump": {"reaction": "warn"}}
+"""Monitor table for experiments that lose frames on purpose (``LoopConfig.frame_loss``): a
+lost frame is an alive-counter jump, which by default (3 in 1000 cycles) stops the run."""
+
+
+@dataclass(frozen=True)
+class Trip:
+    """A check that tripped: which, when, for which leg, the reaction and a clear message."""
+
+    check: str
+    cycle: int
+    leg: int | None
+    reaction: str
+    message: str
+
+    def __str__(self) -> str:
+        where = f"leg {self.leg}: " if self.leg is not None else ""
+        return f"{self.check}: {where}{self.message}"
+
+
+class _Window:
+    def __init__(self, count: int, window: int) -> None:
+        self.count = count
+        self.window = window
+        self.events: deque[int] = deque()
+
+    def add(self, cycle: int, n: int) -> bool:
+        for _ in range(min(n, self.count)):
+            self.events.append(cycle)
+        while self.events and self.events[0] <= cycle - self.window:
+            self.events.popleft()
+        return len(self.events) >= self.count
+
+
+class Monitor:
+    """The checks of one controller node (legs ``legs``). Feed it every cycle; read ``trips``
+    (every trip, warnings included) and ``counts`` (trips per check)."""
+
+    def __init__(
+        self,
+        config: Mapping[str, Any] | None,
+        *,
+        legs: tuple[int, ...],
+        period_s: float,
+        stroke_m: tuple[float, float],
+        force_limit_n: float,
+    ) -> None:
+        self.config = validate(config, SCHEMA, "monitor.")
+        c = self.config
+        self.legs = legs
+        self.period_s = period_s
+        margin = c["stroke"]["margin_m"]
+        self.stroke_m = (stroke_m[0] + margin, stroke_m[1] - margin)
+        self.force_limit_n = force_limit_n
+        self.trips: list[Trip] = []
+        self.counts: Counter[str] = Counter()
+        self._missing = dict.fromkeys(legs, 0)
+        self._saturated = dict.fromkeys(legs, 0)
+        self._inconsistent = dict.fromkeys(legs, 0)
+        self._last: dict[int, tuple[int, float, float]] = {}
+        self._windows = {
+            name: _Window(c[name]["count"], c[name]["window_cycles"])
+            for name in ("counter_jump", "stale", "crc_failure", "sync_overrun")
+        }
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _trip(self, check: str, cycle: int, leg: int | None, message: str) -> Trip:
+        trip = Trip(check, cycle, leg, self.config[check]["reaction"], message)
+        self.trips.append(trip)
+        self.counts[check] += 1
+        return trip
+
+    # --- per frame / per command ------------------------------------------------------------
+    def feedback(self, cycle: int, leg: int, q_m: float, v_m_s: float) -> Trip | None:
+        """A leg's valid feedback of ``cycle``: stroke, velocity and sensor consistency."""
+        self._missing[leg] = 0
+        lo, hi = self.stroke_m
+        trip = None
+        if not lo <= q_m <= hi:
+            trip = self._trip(
+                "stroke", cycle, leg, f"length {q_m:.6f} m outside [{lo:.4f}, {hi:.4f}] m"
+            )
+        limit = self.config["velocity"]["limit_m_s"]
+        if trip is None and abs(v_m_s) > limit:
+            trip = self._trip("velocity", cycle, leg, f"speed {v_m_s:+.5f} m/s beyond {limit} m/s")
+        last = self._last.get(leg)
+        self._last[leg] = (cycle, q_m, v_m_s)
+        if last is not None and last[0] == cycle - 1:
+            dq = q_m - last[1]
+            expected = 0.5 * (last[2] + v_m_s) * self.period_s
+            cfg = self.config["sensor"]
+            if abs(dq - expected) > cfg["tolerance_m"]:
+                self._inconsistent[leg] += 1
+                if self._inconsistent[leg] >= cfg["cycles"] and trip is None:
+                    trip = self._trip(
+                        "sensor",
+                        cycle,
+                        leg,
+                        f"position moved {dq * 1e3:+.4f} mm while the velocity says "
+                        f"{expected * 1e3:+.4f} mm, {self._inconsistent[leg]} cycles in a row "
+                        f"(tolerance {cfg['tolerance_m'] * 1e3:g} mm): stuck or noisy sensor",
+                    )
+            else:
+                self._inconsistent[leg] = 0
+        return trip
+
+    def command(self, cycle: int, leg: int, force_n: float, q_m: float, qd_m: float) -> Trip | None:
+        """The law's (unclipped) force and the tracking error of this cycle."""
+        if abs(force_n) >= self.force_limit_n:
+            self._saturated[leg] += 1
+            n = self.config["force"]["cycles"]
+            if self._saturated[leg] >= n:
+                return self._trip(
+                    "force",
+                    cycle,
+                    leg,
+                    f"force {force_n:+.1f} N at the drive limit {self.force_limit_n:g} N for "
+                    f"{self._saturated[leg]} cycles (limit {n})",
+                )
+        else:
+            self._saturated[leg] = 0
+        limit = self.config["tracking"]["limit_m"]
+        if abs(q_m - qd_m) > limit:
+            return self._trip(
+                "tracking",
+                cycle,
+                leg,
+                f"tracking error {(q_m - qd_m) * 1e3:+.3f} mm beyond {limit * 1e3:g} mm",
+            )
+        return None
+
+    def gains(self, cycle: int, leg: int, state: Mapping[str, float]) -> Trip | None:
+        cfg = self.config["gains"]
+        for key in GAIN_BOUNDS:
+            value = state.get(key)
+            if value is None:
+                continue
+            bound = cfg[f"{key}_max"]
+            if not math.isfinite(value):
+                return self.non_finite(cycle, leg, f"adaptive gain {key} = {value!r}")
+            if abs(value) > bound:
+                return self._trip(
+                    "gains", cycle, leg, f"adaptive gain {key} = {value:.6g} beyond {bound:g}"
+                )
+        return None
+
+    def non_finite(self, cycle: int, leg: int, what: str) -> Trip:
+        return self._trip("non_finite", cycle, leg, what)
+
+    def drive(self, cycle: int, leg: int, what: str) -> Trip:
+        return self._trip("drive", cycle, leg, what)
+
+    def enable_timeout(self, cycle: int, waiting: str) -> Trip | None:
+        limit = self.config["enable"]["timeout_cycles"]
+        if cycle < limit:
+            return None
+        trip = Trip(
+            "enable",
+            cycle,
+            None,
+            "safe_stop",
+            f"not operation enabled after {limit} cycles: {waiting}",
+        )
+        self.trips.append(trip)
+        self.counts["enable"] += 1
+        return trip
+
+    # --- per cycle --------------------------------------------------------------------------
+    def end_of_cycle(
+        self, cycle: int, fed: set[int], late: set[int], events: Mapping[str, int]
+    ) -> list[Trip]:
+        """After the cycle's traffic: legs without valid feedback (``fed`` had one, ``late``
+        got one of an older cycle) and the cycle's new decoder events per check name
+        (``counter_jump``, ``stale``, ``crc_failure``, ``sync_overrun``)."""
+        trips: list[Trip] = []
+        n = self.config["feedback_timeout"]["cycles"]
+        for leg in self.legs:
+            if leg in fed:
+                continue
+            self._missing[leg] += 1
+            self._last.pop(leg, None)
+            if self._missing[leg] >= n:
+                how = "late" if leg in late else "missing"
+                trips.append(
+                    self._trip(
+                        "feedback_timeout",
+                        cycle,
+                        leg,
+                        f"feedback {how} for {self._missing[leg]} consecutive cycles (limit {n})",
+                    )
+                )
+        for name, count in events.items():
+            if count and self._windows[name].add(cycle, count):
+                w = self._windows[name]
+                trips.append(
+                    self._trip(
+                        name,
+                        cycle,
+                        None,
+                        f"{len(w.events)} in the last {w.window} cycles (limit {w.count})",
+                    )
+                )
+                w.events.clear()  # one trip per filled window
+        return trips
