@@ -186,6 +186,7 @@ class ControllerNode:
         self.rejected: list[str] = []
         self.rejections: Counter[str] = Counter()
         self.unexpected = 0
+        self.own_echoes = 0
         force_sig = protocol.message((UNIT if fd else COMMAND).format(leg=1)).signal("force_n")
         self.force_limit_n = min(force_limit_n, float(force_sig.maximum), -float(force_sig.minimum))
         ex_msg = protocol.message((UNIT if fd else EXCHANGE).format(leg=1))
@@ -372,6 +373,9 @@ class ControllerNode:
         """React to one received frame; a bad or unexpected frame is counted, never raised."""
         fid = msg.arbitration_id
         if fid not in self._listened or msg.is_error_frame or msg.is_extended_id:
+            if not msg.is_rx and not msg.is_error_frame:
+                self.own_echoes += 1  # our own frame back (receive_own_messages): not news
+                return
             self.unexpected += 1
             self.rejections["not_subscribed"] += 1
             return
@@ -630,6 +634,8 @@ class ControllerNode:
         if k < 0 or fb.counter != k % 16:
             port.late_cycle = k
             port.stats.feedback_late += 1
+            if port.fed_cycle != k:  # too late to control with, but the drive state is news
+                port.drive_state = state_from_statusword(int(fb.values["status"]))
             return None
         if port.fed_cycle == k:
             return None

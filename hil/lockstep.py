@@ -505,6 +505,7 @@ def run_lockstep(
         buses.append(emulator.bus)
         if faults is not None:
             emulator.bus = faults.wrap(emulator.bus)  # shutdown closes the wrapped bus too
+            buses[-1] = emulator.bus
         tap = RecorderTap(cfg.bus.open(fd=profile.fd), protocol, recorder, cfg.bus.interface)
         buses.append(tap.bus)
         foreign = cfg.bus.open(fd=profile.fd) if injector is not None else None

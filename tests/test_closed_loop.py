@@ -42,17 +42,23 @@ def test_lockstep_classical_profile_is_deterministic_and_uses_its_frames() -> No
     legs = range(1, 7)
     per_leg = ("FEEDBACK", "EXCHANGE", "COMMAND", "HEARTBEAT", "UNIT_HEARTBEAT")
     assert names == {"NMT", "SYNC"} | {f"{m}_{i}" for m in per_leg for i in legs}
-    n = a.stats["cycles"]
+    n = a.stats["sync_cycles"]  # handshake + trajectory + stop
     by_name = {proto.by_id(f).name: p for f, p in a.frames.items()}  # type: ignore[union-attr]
-    cyclic = {k: p for k, p in by_name.items() if k == "SYNC" or k.split("_")[0] in per_leg[:3]}
-    assert len(cyclic) == 19 and all(len(p) == n for p in cyclic.values())
-    # start-up: one NMT start, each node answers once; then drive heartbeats at 10 Hz per
-    # drive, every 25th cycle at 250 Hz
-    assert len(by_name["NMT"]) == 1
+    # every SYNC cycle: SYNC, six FEEDBACK, six COMMAND (handshake and stop ones included)
+    every = {k: p for k, p in by_name.items() if k == "SYNC" or k.split("_")[0] in per_leg[::2]}
+    assert len(every) == 13 and all(len(p) == n for p in every.values())
+    # EXCHANGE only while the law runs: from activation to the quick stop of the final stop
+    quick_stop = dict((phase, c) for c, phase in a.stats["stop_phases"])["quick_stop"]
+    law = quick_stop - a.stats["active_cycle"]
+    assert a.stats["active_cycle"] == 3 and law > a.stats["cycles"]
+    assert all(len(by_name[f"EXCHANGE_{i}"]) == law for i in legs)
+    # NMT start and NMT stop; each node answers the start once, the drives also the stop
+    # (state 0x04); drive heartbeats at 10 Hz per drive, every 25th cycle at 250 Hz
+    assert len(by_name["NMT"]) == 2
     assert all(len(by_name[f"UNIT_HEARTBEAT_{i}"]) == 1 for i in legs)
-    beats = [len(by_name[f"HEARTBEAT_{i}"]) - 1 for i in legs]
+    beats = [len(by_name[f"HEARTBEAT_{i}"]) - 2 for i in legs]
     assert all(n // 25 <= b <= n // 25 + 1 for b in beats)
-    assert a.stats["frames_on_bus"] == 19 * n + sum(beats) + 13
+    assert a.stats["frames_on_bus"] == 13 * n + 6 * law + sum(beats) + 2 + 6 + 12
 
 
 def test_every_cycle_carries_the_fd_schedule(fd_run: RunResult) -> None:
@@ -68,6 +74,9 @@ def test_every_cycle_carries_the_fd_schedule(fd_run: RunResult) -> None:
             "neighbour_stale": 0,
             "force_saturated": 0,
             "exchange_saturated": 0,
+            "force_withheld": 0,
+            "feedback_late": 0,
+            "cycles_held": 0,
         }
 
 
@@ -200,8 +209,15 @@ def _bad_frames(proto: Protocol, cycle: int) -> list[can.Message]:
 
 def test_bad_frames_are_rejected_counted_and_never_used(fd_run: RunResult) -> None:
     proto = Protocol.load()
-    attacked = run_lockstep(LoopConfig(duration_s=SHORT), injector=lambda k: _bad_frames(proto, k))
-    cycles = fd_run.stats["cycles"]
+    # the monitor would (rightly) stop a bus with this many CRC failures; here the subject is
+    # that they are rejected and never used, so its window checks only warn
+    quiet = {name: {"reaction": "warn"} for name in ("crc_failure", "counter_jump", "stale")}
+    attacked = run_lockstep(
+        LoopConfig(duration_s=SHORT, monitor=quiet), injector=lambda k: _bad_frames(proto, k)
+    )
+    assert attacked.stats["phase"] == "inactive"  # the whole run, then the normal stop
+    assert attacked.stats["monitor_counts"].get("crc_failure", 0) > 0  # seen, and warned
+    cycles = fd_run.stats["sync_cycles"]
     injected: dict[int, list[bytes]] = {}
     for k in range(cycles):
         for m in _bad_frames(proto, k):

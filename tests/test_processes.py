@@ -108,6 +108,8 @@ def test_realtime_master_statistics_are_consistent() -> None:
         controller="pid",
         controller_config={"Kp": 2e4, "Ki": 1e3, "Kd": 2e3},
         trajectory=HoldTrajectory(paper_trajectory().sample(0.0)[0]),
+        # these gentle gains sag a few cm before the integral builds up: not this test's subject
+        monitor={"tracking": {"limit_m": 0.2}},
     )
     errors: list[BaseException] = []
 
