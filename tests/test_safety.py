@@ -227,9 +227,11 @@ SCENARIOS: dict[str, tuple[dict[str, Any], str, int | None, int]] = {
     ),
     "payload x15 (beyond the drives)": (
         {"faults": _faults({"kind": "payload", "cycle": C, "mass_factor": 15.0})},
+        # the adaptive law needs time to push to the limit (measured: 0.14 s), then
+        # force.cycles = 20 at the limit; stated: within 0.2 s
         "force",
         None,
-        100,
+        200,
     ),
 }
 
