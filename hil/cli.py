@@ -517,6 +517,14 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     onto.add_argument(
         "--only-messages", metavar="NAME,...", help="only these DBC messages (e.g. SYNC_FD)"
     )
+    onto.add_argument(
+        "--arm",
+        action="store_true",
+        help=(
+            "allow sending onto a real interface (anything but virtual and vcan): the logged "
+            "command frames would command the drives on it"
+        ),
+    )
 
 
 def _names(text: str | None) -> list[str] | None:
@@ -529,6 +537,10 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
 
     if args.channel is None:
         raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
+    from hil.arming import check_arming
+
+    # the log holds command frames (controlwords, forces): onto a real rig they move drives
+    check_arming(args.interface, args.channel, armed=args.arm)
     chosen = select_frames(
         frames,
         Protocol.load(),
@@ -577,10 +589,13 @@ def _run_replay(args: argparse.Namespace) -> int:
             print(f"  {diff}")
         if len(shown) < len(report.differences):
             print(f"  ... and {len(report.differences) - len(shown)} more")
+        for problem in report.problems:
+            print(f"  run: {problem}")
         if not report.network_ready:
             print("warning: the controller saw no complete start-up handshake in the log")
+        print(report.lifecycle_text())
         print(report.summary())
-        if report.differences:
+        if report.differences or report.problems:
             status = EXIT_PROBLEM
     if contents.error is not None:
         print(f"hil replay: error: {contents.error}", file=sys.stderr)

@@ -86,6 +86,7 @@ NMT_OPERATIONAL = 0x05
 
 CONTROLWORD_ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
 _BRAKED = frozenset({State.SWITCH_ON_DISABLED, State.FAULT, State.NOT_READY_TO_SWITCH_ON})
+_FAULTED = frozenset({State.FAULT, State.FAULT_REACTION_ACTIVE})
 
 CycleHook = Callable[[int, int, float, LegUnit], None]
 """Called after each command of the control law on the trajectory: (trajectory step, leg,
@@ -287,6 +288,7 @@ class ControllerNode:
         self.finished = False
         self.stop_log: list[tuple[int, str]] = []  # (cycle, stop phase entered)
         self.emcy_received: list[dict[str, int]] = []
+        self._emcy_text: dict[int, str] = {}  # leg -> the last EMCY's description
         self._events_seen: dict[str, int] = {}
         self._overruns = 0
         self._gain_every = int(self.monitor.config["gains"]["every_cycles"])
@@ -435,24 +437,33 @@ class ControllerNode:
                 p.commands[leg] = commanded
 
     def _on_emcy(self, leg: int, emcy: Decoded) -> None:
+        """An EMCY is diagnosis, not the trigger: the drive's state comes from its statusword
+        (cyclic, alive-counted, CRC-checked every period), which trips the ``drive`` check in
+        the same cycle; the EMCY's text is added to that trip's reason. So a forged EMCY
+        that happened to pass its CRC (1 in 256 x its range check; an event frame has no
+        counter history) is recorded, never acted on."""
         values = {k: int(v) for k, v in emcy.values.items()}
         values["leg"] = leg
         values["cycle"] = self.cycle
-        self.emcy_received.append(values)
+        if len(self.emcy_received) < 1000:
+            self.emcy_received.append(values)
         code = values["error_code"]
         if code == EmcyCode.NO_ERROR:
-            return  # error reset
+            self._emcy_text.pop(leg, None)  # error reset
+            return
         try:
             label = EmcyCode(code).name.lower().replace("_", " ")
         except ValueError:
             label = "unknown code"
+        self._emcy_text[leg] = (
+            f"EMCY 0x{code:04X} ({label}), error register 0x{values['error_register']:02X}, "
+            f"reason {values['reason']}"
+        )
+
+    def _drive_trip(self, port: LegPort, what: str) -> None:
+        emcy = self._emcy_text.get(port.leg)
         self._apply(
-            self.monitor.drive(
-                self.cycle,
-                leg,
-                f"EMCY 0x{code:04X} ({label}), error register 0x{values['error_register']:02X}, "
-                f"reason {values['reason']}, drive status 0x{values['drive_status']:02X}",
-            )
+            self.monitor.drive(self.cycle, port.leg, what + (f" ({emcy})" if emcy else ""))
         )
 
     def _on_sync(self, cycle: int) -> None:
@@ -647,9 +658,9 @@ class ControllerNode:
             self._apply(self.monitor.feedback(k, port.leg, m.q_m, m.q_dot_m_s))
             if self.phase is Phase.ACTIVE and port.drive_state is not State.OPERATION_ENABLED:
                 label = port.drive_state.label if port.drive_state else "undefined"
-                self._apply(
-                    self.monitor.drive(k, port.leg, f"drive left operation enabled: now {label}")
-                )
+                self._drive_trip(port, f"drive left operation enabled: now {label}")
+        elif self.phase is Phase.INACTIVE and port.drive_state in _FAULTED:
+            self._drive_trip(port, f"drive in {port.drive_state.label} during the enable")
         return m
 
     def _runs_law(self) -> bool:

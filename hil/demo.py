@@ -49,6 +49,12 @@ def run_demo(cfg: LoopConfig, out_dir: Path, *, plots: bool = True) -> dict[str,
         f"{stats['cycles']} cycles, {stats['frames_on_bus']} frames on the bus, "
         f"{stats['frames_recorded']} recorded"
     )
+    sync_cycles = stats.get("sync_cycles")
+    if sync_cycles is not None:  # the lifecycle: enable handshake, trajectory, stop
+        print(
+            f"{sync_cycles} SYNC cycles: active from cycle {stats.get('active_cycle')}, "
+            f"ends {stats.get('phase')}"
+        )
     print(md)
     if paper is not None:
         misses = within_factor(table, paper, TARGET_FACTOR)

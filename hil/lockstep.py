@@ -653,6 +653,9 @@ def run_lockstep(
                 r.value: c for r, c in controller.decoder.rejections.items()
             },
             "emulator_rejections": len(emulator.rejected),
+            "emulator_rejections_other": dict(emulator.rejections_other),
+            "controller_accepted": controller.decoder.accepted,
+            "emulator_accepted": emulator.decoder.accepted,
             "emulator_missing_commands": dict(emulator.missing_commands),
             "ports": {leg: vars(p.stats) for leg, p in controller.ports.items()},
             "drive_saturations": driven.drives.saturated_count.tolist(),

@@ -167,42 +167,75 @@ def check_dbc(contents: LogContents, protocol: Protocol, *, accept_mismatch: boo
 # --- replay against the controller -----------------------------------------------------------
 @dataclass(frozen=True)
 class Difference:
-    cycle: int
+    cycle: int  # SYNC cycle (the trajectory step is the cycle minus the activation cycle)
     leg: int
     message: str
     logged: dict[str, float] | None  # None: no such frame in the log
     new: dict[str, float] | None  # None: the controller did not send it
+    when: str = ""  # the replayed controller's phase then: "enable", "step 12", "stop: ramp"
 
     def __str__(self) -> str:
-        where = f"cycle {self.cycle} leg {self.leg} {self.message}"
+        where = f"cycle {self.cycle}" + (f" ({self.when})" if self.when else "")
+        where += f" leg {self.leg} {self.message}"
         if self.logged is None:
-            return f"{where}: not in the log, new force_n={_force(self.new)}"
+            return f"{where}: not in the log, new {_brief(self.new)}"
         if self.new is None:
-            return f"{where}: logged force_n={_force(self.logged)}, not sent by the controller"
+            return f"{where}: logged {_brief(self.logged)}, not sent by the controller"
         changed = [k for k in self.logged if self.logged[k] != self.new.get(k)]
         parts = [f"{k}: logged {self.logged[k]!r}, new {self.new.get(k)!r}" for k in changed]
         return f"{where}: " + ("; ".join(parts) if parts else "payload differs (same values)")
 
 
-def _force(values: Mapping[str, float] | None) -> str:
-    return "?" if values is None else repr(values.get("force_n"))
+def _brief(values: Mapping[str, float] | None) -> str:
+    if values is None:
+        return "?"
+    controlword = values.get("controlword")
+    cw = "?" if controlword is None else f"0x{int(controlword):02X}"
+    return f"force_n={values.get('force_n')!r} controlword={cw}"
 
 
 @dataclass
 class ReplayReport:
-    cycles: int
+    cycles: int  # SYNC cycles replayed and compared (enable handshake, trajectory, stop)
     compared: int
     differences: list[Difference]
     frames_fed: int
     network_ready: bool
     controller: str
     controller_config: dict[str, object]
+    logged_commands: int = 0  # command frames in the log, of the cycles compared
+    active_cycle: int | None = None  # the replayed controller went ACTIVE here
+    finished_cycle: int | None = None  # ... and finished (stop complete) here
+    phase: str = ""  # its phase at the end
+    lifecycle: list[dict[str, object]] = field(default_factory=list)  # its transitions
+    problems: list[str] = field(default_factory=list)  # run-level mismatches (end of run, NMT)
+
+    @property
+    def steps(self) -> int:
+        """Trajectory steps among the cycles replayed."""
+        if self.active_cycle is None:
+            return 0
+        end = self.cycles if self.finished_cycle is None else self.finished_cycle + 1
+        stop = next((int(t["cycle"]) for t in self.lifecycle if t["from"] == "active"), end)  # type: ignore[call-overload]
+        return max(0, stop - self.active_cycle)
+
+    def lifecycle_text(self) -> str:
+        if not self.lifecycle:
+            return "controller lifecycle: no transition (never activated)"
+        return "controller lifecycle: " + "; ".join(
+            f"cycle {t['cycle']} {t['from']} -> {t['to']} ({t['reason']})" for t in self.lifecycle
+        )
 
     def summary(self) -> str:
+        active = "never active" if self.active_cycle is None else (
+            f"{self.steps} trajectory steps from cycle {self.active_cycle}"
+        )  # fmt: skip
+        problems = f", {len(self.problems)} problems" if self.problems else ""
         return (
-            f"replayed {self.cycles} cycles against controller {self.controller} "
-            f"{self.controller_config}: {self.frames_fed} drive frames fed, "
+            f"replayed {self.cycles} cycles ({active}, ends {self.phase}) against controller "
+            f"{self.controller} {self.controller_config}: {self.frames_fed} drive frames fed, "
             f"{self.compared} command frames compared, {len(self.differences)} differences"
+            f"{problems}"
         )
 
 
@@ -221,7 +254,8 @@ class _LoopbackBus(can.BusABC):
 
 
 def drive_frame_ids(protocol: Protocol) -> frozenset[int]:
-    """Identifiers of the messages sent by the drives (every DBC sender a DRIVE_<i> node)."""
+    """Identifiers of the messages sent by the drives (every DBC sender a DRIVE_<i> node):
+    feedback (with the statusword the enable handshake and the stop follow), heartbeats, EMCY."""
     return frozenset(
         lay.frame_id
         for lay in protocol.messages
@@ -229,11 +263,21 @@ def drive_frame_ids(protocol: Protocol) -> frozenset[int]:
     )
 
 
+def _literal(contents: LogContents, key: str) -> Any:
+    text = contents.run[key]
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError) as exc:
+        raise HilError(f"log '{contents.path}': {key} {text!r} unreadable") from exc
+
+
 def loop_config_from_log(
     contents: LogContents, overrides: Mapping[str, object] | None = None
 ) -> Any:
     """The :class:`~hil.lockstep.LoopConfig` of the logged run (controller config changed by
-    ``overrides``)."""
+    ``overrides``). The run's [monitor] and [safe_stop] tables and ``stop_at_end`` are taken
+    from the ``run`` metadata when it holds them (keys ``monitor``, ``safe_stop``,
+    ``stop_at_end``), else the defaults."""
     from hil.lockstep import LoopConfig
 
     run = contents.run
@@ -246,15 +290,19 @@ def loop_config_from_log(
             f"log '{contents.path}': recorded with a custom trajectory, which the log does not "
             "hold; replay against the controller supports the paper's trajectory only"
         )
-    try:
-        config = ast.literal_eval(run["controller_config"])
-    except (ValueError, SyntaxError) as exc:
-        raise HilError(
-            f"log '{contents.path}': controller_config {run['controller_config']!r} unreadable"
-        ) from exc
+    config = _literal(contents, "controller_config")
     if not isinstance(config, dict):
         raise HilError(f"log '{contents.path}': controller_config is not a dict")
     config.update(overrides or {})
+    tables: dict[str, Any] = {}
+    for key in ("monitor", "safe_stop"):
+        if key in run:
+            value = _literal(contents, key)
+            if not isinstance(value, dict):
+                raise HilError(f"log '{contents.path}': {key} is not a dict")
+            tables[key] = value
+    if "stop_at_end" in run:
+        tables["stop_at_end"] = run["stop_at_end"].strip().lower() in ("true", "1", "yes")
     params_path = run.get("params_path") or None
     return LoopConfig(
         controller=run["controller"],
@@ -264,6 +312,7 @@ def loop_config_from_log(
         duration_s=float(run["duration_s"]),
         params_path=params_path,
         blend_s=float(run.get("blend_s", "0.05")),
+        **tables,
     )
 
 
@@ -272,10 +321,31 @@ def _command_values(protocol: Protocol, name: str, data: bytes) -> dict[str, flo
     return {k: float(v) for k, v in values.items()}
 
 
+def _when(controller: Any) -> str:
+    """The controller's phase at its current cycle, for a difference's report."""
+    from hil.lifecycle import Phase
+
+    phase = controller.phase
+    if phase is Phase.ACTIVE:
+        return f"step {controller.step_of(controller.cycle)}"
+    if phase is Phase.STOPPING:
+        return f"stop: {controller.stop_phase}"
+    if phase is Phase.INACTIVE:
+        return "enable" if controller.lifecycle.active_cycle is None else "stopped"
+    return phase.value
+
+
 def replay_against_controller(
     contents: LogContents, overrides: Mapping[str, object] | None = None
 ) -> ReplayReport:
-    """Feed the log's drive frames to a fresh controller in lock-step; compare its commands."""
+    """Feed the log's drive frames to a fresh controller in lock-step; compare its commands.
+
+    The fresh controller runs the whole lifecycle from the logged drive frames: the enable
+    handshake (its controlwords follow the logged statuswords), the trajectory from the
+    activation cycle, the safe stop at the end of the run (ramp, quick stop, brake; also after
+    a logged EMCY or a monitor trip). Every command frame of every SYNC cycle is compared, and
+    at the run level (``problems``): the log's master sent its NMT stop exactly when the fresh
+    controller finished (no SYNC after that, none missing), with the same payload."""
     from hil.lockstep import make_controller, prepare
 
     cfg = loop_config_from_log(contents, overrides)
@@ -283,81 +353,180 @@ def replay_against_controller(
     protocol = setup.protocol
     fd = setup.profile.fd
     command_ids = _command_ids(protocol, fd)
+    nmt_id = protocol.message(NMT).frame_id
     queue: deque[can.Message] = deque()
     new: dict[tuple[int, int], bytes] = {}
+    new_nmt: list[bytes] = []
+    when: dict[int, str] = {}
 
     def on_send(msg: can.Message) -> None:
-        leg = command_ids.get(msg.arbitration_id)
+        fid = msg.arbitration_id
+        leg = command_ids.get(fid)
         if leg is not None:
             new.setdefault((controller.cycle, leg), bytes(msg.data))
+            when[controller.cycle] = _when(controller)
+        elif fid == nmt_id:
+            new_nmt.append(bytes(msg.data))
         queue.append(msg)  # receive_own_messages: co-hosted units hear each other
 
     controller = make_controller(setup, cfg)
     controller.bus = bus = _LoopbackBus(on_send)
     try:
-        logged, fed, ready = _feed(contents, controller, queue, setup, protocol)
+        feed = _Feed(contents, controller, queue, setup, protocol, when)
+        feed.run(new_nmt)
     finally:
         bus.shutdown()
-    last = controller.cycle
+    last = feed.cycle
     if contents.error is not None:
         last -= 1  # a cut log: its last cycle is incomplete, compare the ones before
-    return _report(cfg, last, protocol, fd, logged, new, fed, ready)
+    report = _report(cfg, last, protocol, fd, feed.logged, new, feed.fed, feed.ready, when)
+    report.active_cycle = controller.lifecycle.active_cycle
+    report.finished_cycle = feed.finished_cycle
+    report.phase = controller.phase.value
+    report.lifecycle = controller.transitions()
+    report.problems = feed.problems
+    return report
 
 
-def _feed(
-    contents: LogContents,
-    controller: Any,
-    queue: deque[can.Message],
-    setup: Any,
-    protocol: Protocol,
-) -> tuple[dict[tuple[int, int], bytes], int, bool]:
-    fd = setup.profile.fd
-    period = setup.period_s
-    drive_ids = drive_frame_ids(protocol)
-    sync_codec = protocol.codec(SYNC_FD if fd else SYNC)
-    sync_id = sync_codec.layout.frame_id
-    nmt_id = protocol.message(NMT).frame_id
-    command_ids = _command_ids(protocol, fd)
+class _Feed:
+    """The log, frame by frame, into the controller: drive frames queued and handled in log
+    order; at each logged SYNC the previous cycle is closed (its deadline) and the controller
+    sends its own SYNC of that cycle."""
 
-    def drain() -> None:
-        while queue:
-            controller.handle(queue.popleft())
+    def __init__(
+        self,
+        contents: LogContents,
+        controller: Any,
+        queue: deque[can.Message],
+        setup: Any,
+        protocol: Protocol,
+        when: dict[int, str],
+    ) -> None:
+        self.contents = contents
+        self.controller = controller
+        self.queue = queue
+        self.setup = setup
+        self.protocol = protocol
+        self.when = when
+        self.logged: dict[tuple[int, int], bytes] = {}
+        self.fed = 0
+        self.ready = False
+        self.cycle = -1  # the last SYNC cycle sent
+        self.closed = -1  # the last cycle closed (deadline)
+        self.finished_cycle: int | None = None
+        self.problems: list[str] = []
 
-    logged: dict[tuple[int, int], bytes] = {}
-    fed = 0
-    started = False
-    cycle = -1
-    ready = False
-    for _bus, msg in contents.frames:
-        fid = msg.arbitration_id
-        if msg.is_extended_id or msg.is_error_frame:
-            continue
-        if fid in drive_ids:
-            queue.append(msg)
-            fed += 1
-        elif fid == nmt_id and not started:
-            started = True
-            controller.start_network()
-        elif fid == sync_id:
-            drain()
-            if cycle >= 0:
-                controller.on_deadline()
-                drain()
-            elif started:
-                ready = controller.network_ready()
-            counter = int(sync_codec.unpacker(bytearray(msg.data))[0]["cycle_counter"])
-            previous = controller.cycle  # the 16-bit cycle counter wraps after 65536 cycles
-            cycle = counter if previous < 0 else previous + (counter - previous) % 65536
-            if cycle >= setup.cycles:
-                break
-            controller.send_sync(cycle)
-        elif fid in command_ids:
-            logged.setdefault((round(msg.timestamp / period), command_ids[fid]), bytes(msg.data))
-    drain()
-    if cycle >= 0:
-        controller.on_deadline()
-        drain()
-    return logged, fed, ready
+    def drain(self) -> None:
+        while self.queue:
+            self.controller.handle(self.queue.popleft())
+
+    def close_cycle(self) -> None:
+        self.drain()
+        if self.cycle > self.closed:
+            self.controller.on_deadline()
+            self.drain()
+            self.closed = self.cycle
+
+    def _stop_expected(self) -> bool:
+        """Would the log's master stop here? (The lock-step loop ends when the controller is
+        finished or after ``max_cycles`` SYNCs.)"""
+        return self.controller.finished or self.cycle + 1 >= self.controller.max_cycles
+
+    def _state(self) -> str:
+        c = self.controller
+        stop = f", stop phase {c.stop_phase}" if c.stop_phase else ""
+        return f"phase {c.phase.value}{stop}"
+
+    def run(self, new_nmt: list[bytes]) -> None:
+        from hil.controller_node import NMT_START, NMT_STOP
+
+        protocol = self.protocol
+        controller = self.controller
+        fd = self.setup.profile.fd
+        drive_ids = drive_frame_ids(protocol)
+        sync_codec = protocol.codec(SYNC_FD if fd else SYNC)
+        sync_id = sync_codec.layout.frame_id
+        nmt_codec = protocol.codec(NMT)
+        nmt_id = nmt_codec.layout.frame_id
+        command_ids = _command_ids(protocol, fd)
+        started = False
+        stop_logged: bytes | None = None
+        for _bus, msg in self.contents.frames:
+            fid = msg.arbitration_id
+            if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                continue
+            if fid in drive_ids:
+                self.queue.append(msg)
+                self.fed += 1
+            elif fid == nmt_id:
+                command = int(nmt_codec.unpacker(bytearray(msg.data))[0]["command"])
+                if command == NMT_START and not started:
+                    started = True  # a process master repeats it until every node answers
+                    controller.start_network()
+                elif command == NMT_STOP and stop_logged is None:
+                    stop_logged = bytes(msg.data)
+                    self.close_cycle()
+                    if not self._stop_expected():
+                        self.problems.append(
+                            f"the log's master sent NMT stop after cycle {self.cycle}, where the "
+                            f"controller is not finished ({self._state()})"
+                        )
+                    else:
+                        sent = len(new_nmt)
+                        controller.stop_network()
+                        mine = new_nmt[sent:]
+                        if mine != [stop_logged]:
+                            self.problems.append(
+                                f"NMT stop: logged {stop_logged.hex()}, the controller sent "
+                                f"{', '.join(m.hex() for m in mine) or 'nothing'}"
+                            )
+            elif fid == sync_id:
+                if stop_logged is not None:
+                    self.problems.append(
+                        f"the log has a SYNC after its NMT stop (cycle {self.cycle})"
+                    )
+                    break
+                self.close_cycle()
+                if self.cycle < 0 and started:
+                    self.ready = controller.network_ready()
+                counter = int(sync_codec.unpacker(bytearray(msg.data))[0]["cycle_counter"])
+                previous = self.cycle  # the 16-bit cycle counter wraps after 65536 cycles
+                cycle = counter if previous < 0 else previous + (counter - previous) % 65536
+                if self._stop_expected() and previous >= 0:
+                    why = (
+                        f"finished at cycle {self.finished_cycle}"
+                        if controller.finished
+                        else f"reached its max_cycles {controller.max_cycles}"
+                    )
+                    self.problems.append(
+                        f"the log goes on with SYNC cycle {cycle}: the controller {why} "
+                        f"({self._state()}), its master would have sent NMT stop instead"
+                    )
+                    break
+                controller.send_sync(cycle)
+                self.cycle = cycle
+                self.when.setdefault(cycle, _when(controller))
+                if controller.finished and self.finished_cycle is None:
+                    self.finished_cycle = cycle
+            elif fid in command_ids and self.cycle >= 0:
+                values, _ = protocol.codec(protocol.by_id(fid).name).unpacker(  # type: ignore[union-attr]
+                    bytearray(msg.data)
+                )
+                counter = int(values.get("alive_counter", self.cycle % 16))
+                cycle = self.cycle - ((self.cycle - counter) % 16)  # a late frame: its cycle
+                self.logged.setdefault((cycle, command_ids[fid]), bytes(msg.data))
+        self.close_cycle()
+        if self.contents.error is not None or self.cycle < 0:
+            return  # a cut log: its end is not the run's
+        if stop_logged is None:
+            self.problems.append(
+                f"the log ends after cycle {self.cycle} without the master's NMT stop"
+                + (
+                    ""
+                    if self._stop_expected()
+                    else f"; the controller is not finished ({self._state()})"
+                )
+            )
 
 
 def _command_ids(protocol: Protocol, fd: bool) -> dict[int, int]:
@@ -376,6 +545,7 @@ def _report(
     new: dict[tuple[int, int], bytes],
     fed: int,
     ready: bool,
+    when: Mapping[int, str],
 ) -> ReplayReport:
     differences: list[Difference] = []
     compared = 0
@@ -397,6 +567,7 @@ def _report(
                 name,
                 None if old_data is None else _command_values(protocol, name, old_data),
                 None if new_data is None else _command_values(protocol, name, new_data),
+                when.get(k, ""),
             )
         )
     return ReplayReport(
@@ -407,6 +578,7 @@ def _report(
         network_ready=ready,
         controller=cfg.controller,
         controller_config=dict(cfg.controller_config),
+        logged_commands=sum(1 for k, _ in logged if k <= last_cycle),
     )
 
 

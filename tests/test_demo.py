@@ -54,16 +54,30 @@ def test_demo_log_holds_every_frame_raw_and_decoded(demo_dir: Path) -> None:
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     beats = sum(v for k, v in counts.items() if k.startswith("/can/virtual/HEARTBEAT_"))
     assert beats >= 6  # 10 Hz per drive over 1.2 s
-    # start-up: one NMT start answered by six drive and six leg-unit heartbeats
-    assert counts["/can/virtual/NMT"] == 1
+    # start-up: one NMT start answered by six drive and six leg-unit heartbeats; end of run:
+    # one NMT stop (answered by the drives' heartbeats, counted in beats)
+    assert counts["/can/virtual/NMT"] == 2
     assert sum(v for k, v in counts.items() if k.startswith("/can/virtual/UNIT_HEARTBEAT_")) == 6
-    total = 13 * stats["cycles"] + beats + 1 + 6
+    # every SYNC cycle (enable handshake, trajectory, safe stop): SYNC, 6 feedback, 6 commands
+    sync_cycles = stats["sync_cycles"]
+    lifecycle = stats["lifecycle"]
+    assert [(t["from"], t["to"]) for t in lifecycle] == [
+        ("inactive", "active"),
+        ("active", "stopping"),
+        ("stopping", "inactive"),
+    ]
+    assert lifecycle[0]["cycle"] == stats["active_cycle"] > 0  # after the enable handshake
+    assert lifecycle[1]["cycle"] == stats["active_cycle"] + stats["cycles"]  # end of trajectory
+    assert lifecycle[2]["cycle"] == sync_cycles - 1  # stop complete: the master's last SYNC
+    assert counts["/can/virtual/SYNC_FD"] == sync_cycles
+    assert counts["/can/virtual/UNIT_1"] == counts["/can/virtual/FEEDBACK_FD_1"] == sync_cycles
+    total = 13 * sync_cycles + beats + 2 + 6
     assert counts["/can/virtual/frames"] == stats["frames_on_bus"] == total
     decoded = sum(
         v for k, v in counts.items() if k.startswith("/can/virtual/") and k != "/can/virtual/frames"
     )
     assert decoded == stats["frames_on_bus"]  # every frame decoded (none rejected here)
-    assert counts["/emulator/truth"] == stats["cycles"]
+    assert counts["/emulator/truth"] == sync_cycles  # the plant's pose at every SYNC
     assert "BO_ 385 FEEDBACK_1" in metadata["dbc"]["text"]
     assert metadata["run"]["controller"] == "fafs"
 

@@ -20,6 +20,7 @@ import can
 from mcap.reader import make_reader
 
 from hil.cli import EXIT_SIGTERM
+from hil.controller_node import NMT_STOP
 from hil.lockstep import BusConfig, LoopConfig, run_lockstep
 from hil.processes import ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
@@ -76,33 +77,53 @@ def test_run_and_emulate_record_every_frame_they_receive_and_send(tmp_path: Path
         assert contents.run["dbc_sha256"]
         assert {bus for bus, _ in contents.frames} == {"virtual"}
     # the emulator records what it saw on the bus, nothing else: every frame but those sent
-    # before it opened its bus (NMT repeats, the units' heartbeats) and the last cycle's
-    # commands, which come after it answered its last SYNC
+    # before it opened its bus (NMT start repeats, the units' heartbeats). It runs until the
+    # master's NMT stop, so it has the last cycle's commands too.
+    nmt_id = PROTOCOL.message("NMT").frame_id
+    nmt_stop = (nmt_id, bytes([NMT_STOP, 0]))
     on_the_bus = Counter((m.arbitration_id, bytes(m.data)) for m in seen)
+    assert on_the_bus[nmt_stop] == 1
     emu_log = read_log(emu_cfg.record_path)  # type: ignore[arg-type]
     recorded = Counter((m.arbitration_id, bytes(m.data)) for _, m in emu_log.frames)
     assert not recorded - on_the_bus
+    assert recorded[nmt_stop] == 1
     missed = on_the_bus - recorded
-    unit_ids = {PROTOCOL.message(f"UNIT_{leg}").frame_id for leg in range(1, 7)}
-    late = {fid: n for (fid, _), n in missed.items() if fid in unit_ids}
-    assert sum(late.values()) <= 6
-    early = {fid for fid, _ in missed} - unit_ids
-    assert early <= {PROTOCOL.message("NMT").frame_id} | {0x720 + leg for leg in range(1, 7)}
+    early = {fid for fid, _ in missed}
+    assert early <= {nmt_id} | {0x720 + leg for leg in range(1, 7)}
+    assert nmt_stop not in missed
     # the controller hears its own frames back too (receive_own_messages): what it received
-    # and what it sent are each on the bus (it stops once the last cycle is complete, so a
-    # few frames after that stay unread)
+    # and what it sent are each on the bus. It stops reading once its commands of the last
+    # cycle are out, i.e. right after the last drive feedback; what it leaves unread is
+    # exactly the bus after that frame: that cycle's heartbeats, its own commands, its NMT
+    # stop and the drives' heartbeats answering it
     ctl_records = _frame_records(ctl_cfg.record_path)  # type: ignore[arg-type]
+    got: dict[str, Counter[tuple[int, bytes]]] = {}
     for direction in ("rx", "tx"):
-        got = Counter(
+        got[direction] = Counter(
             (r["id"], bytes.fromhex(r["data"])) for r in ctl_records if r["dir"] == direction
         )
-        assert got and not got - on_the_bus
-    assert ctl.extra["recording"]["frames_received"] >= on_bus - 12
+        assert got[direction] and not got[direction] - on_the_bus
+    feedback_ids = {PROTOCOL.message(f"FEEDBACK_FD_{leg}").frame_id for leg in range(1, 7)}
+    last_feedback = max(i for i, m in enumerate(seen) if m.arbitration_id in feedback_ids)
+    after = Counter((m.arbitration_id, bytes(m.data)) for m in seen[last_feedback + 1 :])
+    assert on_the_bus - got["rx"] == after
+    assert after[nmt_stop] == 1 and got["tx"][nmt_stop] == 1
+    unit_ids = {PROTOCOL.message(f"UNIT_{leg}").frame_id for leg in range(1, 7)}
+    assert sum(n for (fid, _), n in after.items() if fid in unit_ids) == 6
+    assert ctl.extra["recording"]["frames_received"] == on_bus - sum(after.values())
+    # both processes went through the lifecycle: SYNC cycles = handshake + trajectory + stop
+    assert ctl.extra["phase"] == "inactive"
+    assert [(t["from"], t["to"]) for t in ctl.extra["lifecycle"]] == [
+        ("inactive", "active"),
+        ("active", "stopping"),
+        ("stopping", "inactive"),
+    ]
+    assert ctl.cycles == emu.cycles == ctl.extra["lifecycle"][-1]["cycle"] + 1
     emu_topics = _topic_counts(emu_cfg.record_path)  # type: ignore[arg-type]
     assert emu_topics["/emulator/truth"] == cycles
     assert emu_topics["/can/virtual/frames"] == emu.extra["recording"]["frames_recorded"]
     assert emu_topics["/can/virtual/FEEDBACK_FD_1"] == cycles  # decoded per message
-    assert emu_topics["/can/virtual/UNIT_1"] == cycles - 1  # not the last cycle's (above)
+    assert emu_topics["/can/virtual/UNIT_1"] == cycles  # the last cycle's too (until NMT stop)
     assert "/emulator/truth" not in _topic_counts(ctl_cfg.record_path)  # type: ignore[arg-type]
     # same run metadata keys as a lock-step recording
     lockstep_log = tmp_path / "lockstep.mcap"

@@ -3,15 +3,19 @@ python-can formats, damaged logs, DBC version check (issue 6, first slice)."""
 
 from __future__ import annotations
 
+import json
 import struct
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
 from mcap.reader import make_reader
 
 from hil.cli import EXIT_OK, EXIT_PROBLEM, EXIT_USAGE, main
+from hil.controller_node import NMT_STOP
 from hil.lockstep import LoopConfig, run_lockstep
+from hil.protocol.cia402 import CONTROLWORD, Command
 from hil.protocol.codec import Protocol
 from hil.record import McapRecorder
 from hil.replay import (
@@ -25,6 +29,10 @@ from hil.replay import (
 
 DATA = Path(__file__).parent / "data"
 COMMITTED_LOG = DATA / "demo-fafs-0.2s.mcap"  # hil demo --duration-s 0.2 (fafs, fd-1M-8M)
+COMMITTED_LOG_MAX_BYTES = 700_000
+"""Keeps the committed log small. Was 400 kB when a run was its trajectory only (201 cycles
+for 0.2 s); a run now also holds the enable handshake and the safe stop at the end (401 SYNC
+cycles for 0.2 s, ~620 kB), so the bound grew with it."""
 K_R_0 = 50000.0  # fafs default K_r_hat(0)
 
 
@@ -39,6 +47,22 @@ def demo_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo")
     assert main(["demo", "--out", str(out), "--duration-s", "0.3", "--no-plots"]) == EXIT_OK
     return out / "run.mcap"
+
+
+def demo_stats(log: Path) -> dict[str, Any]:
+    """The run's own statistics (hil demo's stats.json next to its run.mcap)."""
+    stats: dict[str, Any] = json.loads((log.parent / "stats.json").read_text())
+    return stats
+
+
+def transitions(records: list[dict[str, object]]) -> list[tuple[object, object, object]]:
+    return [(t["cycle"], t["from"], t["to"]) for t in records]
+
+
+def frames_of(contents: LogContents, *names: str) -> list[can.Message]:
+    protocol = Protocol.load()
+    ids = {protocol.message(name).frame_id for name in names}
+    return [m for _, m in contents.frames if m.arbitration_id in ids and not m.is_extended_id]
 
 
 def frame_key(msg: can.Message) -> tuple[object, ...]:
@@ -57,9 +81,27 @@ def frame_key(msg: can.Message) -> tuple[object, ...]:
 def test_replay_unchanged_controller_has_no_difference(
     demo_log: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    stats = demo_stats(demo_log)
     assert main(["replay", str(demo_log), "--against-controller"]) == EXIT_OK
     out = capsys.readouterr().out
-    assert "301 cycles" in out and "1806 command frames compared, 0 differences" in out
+    # every SYNC cycle of the run: enable handshake, trajectory, safe stop (not only the steps)
+    sync_cycles = stats["sync_cycles"]
+    assert sync_cycles > stats["cycles"] + stats["active_cycle"]
+    steps = (
+        f"({stats['cycles']} trajectory steps from cycle {stats['active_cycle']}, ends inactive)"
+    )
+    assert f"replayed {sync_cycles} cycles {steps}" in out
+    assert f"{6 * sync_cycles} command frames compared, 0 differences" in out
+    assert f"cycle {stats['active_cycle']} inactive -> active" in out
+    report = replay_against_controller(read_log(demo_log))
+    assert report.cycles == sync_cycles and report.compared == 6 * sync_cycles
+    assert report.logged_commands == report.compared
+    assert report.steps == stats["cycles"]
+    assert report.active_cycle == stats["active_cycle"]
+    assert report.phase == stats["phase"] == "inactive"
+    assert report.finished_cycle == sync_cycles - 1  # the master stops after that SYNC
+    assert transitions(report.lifecycle) == transitions(stats["lifecycle"])
+    assert report.problems == [] and report.differences == []
 
 
 def test_replay_catches_one_bit_change_of_a_gain(
@@ -71,7 +113,9 @@ def test_replay_catches_one_bit_change_of_a_gain(
     status = main(["replay", str(demo_log), "--against-controller", "--set", f"K_r_0={changed!r}"])
     assert status == EXIT_PROBLEM
     out = capsys.readouterr().out
-    assert "cycle 0 leg 1 UNIT_1: force_n: logged " in out
+    # the handshake's commands (force 0) are the same; the first force differs at step 0
+    active = demo_stats(demo_log)["active_cycle"]
+    assert f"cycle {active} (step 0) leg 1 UNIT_1: force_n: logged " in out
     assert ", new " in out
     line = next(x for x in out.splitlines() if x.startswith("replayed"))
     assert "0 differences" not in line
@@ -79,10 +123,12 @@ def test_replay_catches_one_bit_change_of_a_gain(
 
 def test_replay_report_names_cycle_leg_and_values(demo_log: Path) -> None:
     contents = read_log(demo_log)
+    stats = demo_stats(demo_log)
     report = replay_against_controller(contents, {"K_r_0": flip_bit(K_R_0, 32)})
-    assert report.compared == 6 * 301 and report.differences
+    assert report.compared == 6 * stats["sync_cycles"] and report.differences
     first = report.differences[0]
-    assert (first.cycle, first.leg, first.message) == (0, 1, "UNIT_1")
+    assert (first.cycle, first.leg, first.message) == (stats["active_cycle"], 1, "UNIT_1")
+    assert first.when == "step 0"
     assert first.logged is not None and first.new is not None
     assert first.logged["force_n"] != first.new["force_n"]
     assert abs(first.logged["force_n"] - first.new["force_n"]) < 1.0  # decoded, in N
@@ -93,18 +139,42 @@ def test_committed_log_replays_against_the_current_controller(
 ) -> None:
     """The CI regression check: a controller change that alters any command frame fails here
     (re-record tests/data/demo-fafs-0.2s.mcap with `hil demo --duration-s 0.2` if intended)."""
-    assert COMMITTED_LOG.stat().st_size < 400_000
+    assert COMMITTED_LOG.stat().st_size < COMMITTED_LOG_MAX_BYTES
+    contents = read_log(COMMITTED_LOG)
+    syncs = len(frames_of(contents, "SYNC_FD"))
+    commands = frames_of(contents, *(f"UNIT_{leg}" for leg in range(1, 7)))
+    assert len(commands) == 6 * syncs
     assert main(["replay", str(COMMITTED_LOG), "--against-controller"]) == EXIT_OK
-    assert "1206 command frames compared, 0 differences" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"replayed {syncs} cycles" in out
+    assert f"{len(commands)} command frames compared, 0 differences" in out
+    # the log holds the whole lifecycle: handshake, law (enable operation), quick stop, brake
+    controlwords = {
+        int(Protocol.load().codec("UNIT_1").unpacker(bytearray(m.data))[0]["controlword"])
+        for m in commands
+    }
+    assert {
+        CONTROLWORD[c]
+        for c in (
+            Command.SHUTDOWN,
+            Command.SWITCH_ON,
+            Command.ENABLE_OPERATION,
+            Command.QUICK_STOP,
+            Command.DISABLE_VOLTAGE,
+        )
+    } <= controlwords
 
 
 def test_replay_classical_profile(tmp_path: Path) -> None:
     path = tmp_path / "classical.mcap"
-    run_lockstep(LoopConfig(profile="classical-1M", duration_s=0.1, record_path=path))
+    result = run_lockstep(LoopConfig(profile="classical-1M", duration_s=0.1, record_path=path))
+    assert result.stats["cycles"] == 26  # 250 Hz: 0.1 s of trajectory
     contents = read_log(path)
     report = replay_against_controller(contents)
-    assert report.cycles == 26 and report.compared == 6 * 26  # 250 Hz
-    assert report.differences == [] and report.network_ready
+    sync_cycles = result.stats["sync_cycles"]
+    assert report.cycles == sync_cycles and report.compared == 6 * sync_cycles
+    assert report.active_cycle == result.stats["active_cycle"] and report.steps == 26
+    assert report.differences == [] and report.problems == [] and report.network_ready
     assert replay_against_controller(contents, {"K_eps": flip_bit(50000.0, 40)}).differences
 
 
@@ -113,6 +183,108 @@ def test_drive_frames_are_chosen_by_dbc_senders() -> None:
     names = {protocol.by_id(fid).name for fid in drive_frame_ids(protocol)}  # type: ignore[union-attr]
     assert "FEEDBACK_FD_3" in names and "HEARTBEAT_6" in names and "FEEDBACK_1" in names
     assert not names & {"SYNC", "SYNC_FD", "NMT", "UNIT_1", "COMMAND_1", "UNIT_HEARTBEAT_1"}
+
+
+def cycles_of(contents: LogContents) -> list[tuple[int, list[tuple[str, can.Message]]]]:
+    """The log's frames cut at each SYNC: (cycle, frames from that SYNC to the next); the
+    frames before the first SYNC are cycle -1."""
+    sync_id = Protocol.load().message("SYNC_FD").frame_id
+    out: list[tuple[int, list[tuple[str, can.Message]]]] = [(-1, [])]
+    for bus, msg in contents.frames:
+        if msg.arbitration_id == sync_id:
+            out.append((out[-1][0] + 1, []))
+        out[-1][1].append((bus, msg))
+    return out
+
+
+def rewrite_frames(
+    contents: LogContents, path: Path, frames: list[tuple[str, can.Message]]
+) -> Path:
+    with McapRecorder(
+        path, metadata=contents.run, dbc_text=contents.metadata["dbc"]["text"]
+    ) as rec:
+        for bus, msg in frames:
+            rec.record_frame(bus, msg)
+    return path
+
+
+def test_replay_checks_the_enable_handshake_controlwords(tmp_path: Path) -> None:
+    """A handshake command (force 0) whose controlword differs is a difference too: here the
+    log's leg 2 got 'enable operation' at cycle 1, where the controller sends 'switch on'."""
+    protocol = Protocol.load()
+    contents = read_log(COMMITTED_LOG)
+    unit_2 = protocol.message("UNIT_2").frame_id
+    frames = []
+    for cycle, part in cycles_of(contents):
+        for bus, msg in part:
+            if cycle == 1 and msg.arbitration_id == unit_2:
+                values = protocol.codec("UNIT_2").unpacker(bytearray(msg.data))[0]
+                assert values["controlword"] == CONTROLWORD[Command.SWITCH_ON]
+                msg = protocol.encode_unit_frame(
+                    2, force_n=0.0, controlword=CONTROLWORD[Command.ENABLE_OPERATION], mode=10,
+                    c_dq=0.0, c_dq_rate=0.0, counter=1,
+                )  # fmt: skip
+                msg.timestamp = part[0][1].timestamp
+            frames.append((bus, msg))
+    report = replay_against_controller(
+        read_log(rewrite_frames(contents, tmp_path / "hs.mcap", frames))
+    )
+    assert [(d.cycle, d.leg, d.when) for d in report.differences] == [(1, 2, "enable")]
+    assert "controlword: logged 15.0, new 7.0" in str(report.differences[0])
+    assert report.problems == []
+
+
+def test_replay_checks_the_end_of_run_stop(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The run ends with the safe stop and the master's NMT stop: a log whose master stopped
+    one cycle early (the last cycle's frames cut, the NMT stop kept) or that has no NMT stop
+    is reported, exit status 1."""
+    contents = read_log(COMMITTED_LOG)
+    parts = cycles_of(contents)
+    last, tail = parts[-1]
+    nmt = Protocol.load().message("NMT").frame_id
+    stop = [(b, m) for b, m in tail if m.arbitration_id == nmt]
+    assert [bytes(m.data)[0] for _, m in stop] == [NMT_STOP]
+    early = [f for _, part in parts[:-1] for f in part] + stop
+    path = rewrite_frames(contents, tmp_path / "early.mcap", early)
+    assert main(["replay", str(path), "--against-controller"]) == EXIT_PROBLEM
+    out = capsys.readouterr().out
+    assert f"run: the log's master sent NMT stop after cycle {last - 1}, where the controller " \
+        "is not finished (phase stopping, stop phase quick_stop)" in out  # fmt: skip
+    assert ", 0 differences, 1 problems" in out
+    no_stop = [
+        f for f in contents.frames if f[1].arbitration_id != nmt or bytes(f[1].data)[0] != NMT_STOP
+    ]
+    path = rewrite_frames(contents, tmp_path / "no-stop.mcap", no_stop)
+    report = replay_against_controller(read_log(path))
+    assert report.problems == [f"the log ends after cycle {last} without the master's NMT stop"]
+    assert report.differences == []
+
+
+def test_replay_feeds_the_drives_emcy(tmp_path: Path) -> None:
+    """A drive fault (EMCY) in the log: the replayed controller stops on it like the logged
+    one (same transitions, same commands); without the EMCY frames it reacts otherwise."""
+    path = tmp_path / "emcy.mcap"
+    fault = {"kind": "drive_fault", "leg": 3, "cycle": 50, "code": "over_current"}
+    result = run_lockstep(
+        LoopConfig(duration_s=0.1, record_path=path, faults={"seed": 1, "fault": [fault]})
+    )
+    stats = result.stats
+    assert stats["phase"] == "fault" and stats["emcy_sent"]
+    contents = read_log(path)
+    report = replay_against_controller(contents)
+    assert report.differences == [] and report.problems == []
+    assert report.compared == 6 * stats["sync_cycles"]
+    assert report.lifecycle == stats["lifecycle"]  # reasons too: the EMCY's code is named
+    assert "EMCY 0x2310" in str(report.lifecycle[1]["reason"])
+    emcy = {Protocol.load().message(f"EMCY_{leg}").frame_id for leg in range(1, 7)}
+    assert any(m.arbitration_id in emcy for _, m in contents.frames)
+    without = [f for f in contents.frames if f[1].arbitration_id not in emcy]
+    other = replay_against_controller(
+        read_log(rewrite_frames(contents, tmp_path / "x.mcap", without))
+    )
+    assert other.lifecycle != report.lifecycle
 
 
 # --- DBC version -----------------------------------------------------------------------------
@@ -161,7 +333,13 @@ def test_mcap_to_python_can_format_and_back_keeps_every_frame(
     assert main(["replay", str(exported), "--import", str(back)]) == EXIT_OK
     assert f"imported {len(original.frames)} frames" in capsys.readouterr().out
     again = read_log(back)
-    assert again.error is None and len(again.frames) == len(original.frames) == 2639
+    with open(COMMITTED_LOG, "rb") as f:  # the writer's own count, from the summary section
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    written = {ch.topic: summary.statistics.channel_message_counts[cid]
+               for cid, ch in summary.channels.items()}  # fmt: skip
+    assert again.error is None and len(again.frames) == len(original.frames)
+    assert len(original.frames) == written["/can/virtual/frames"]
     for (_, a), (_, b) in zip(original.frames, again.frames, strict=True):
         assert frame_key(a) == frame_key(b)
         assert abs(a.timestamp - b.timestamp) <= TIME_RESOLUTION_S[suffix]
@@ -350,6 +528,19 @@ def test_replay_onto_bus_refuses_unknown_names_and_a_missing_channel(
     assert "no DBC node DRIVE_9" in capsys.readouterr().err
     assert main(["replay", str(demo_log), "--onto-bus"]) == EXIT_USAGE
     assert "--channel" in capsys.readouterr().err
+
+
+def test_replay_onto_a_real_interface_needs_arm(capsys: pytest.CaptureFixture[str]) -> None:
+    """The log's command frames would command real drives: socketcan can0 is refused without
+    --arm (here can0 does not exist, which the arming check refuses as well), before any bus
+    is opened."""
+    args = ["replay", str(COMMITTED_LOG), "--onto-bus", "--interface", "socketcan",
+            "--channel", "can0", "--as-fast-as-possible"]  # fmt: skip
+    assert main(args) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "interface 'socketcan' channel 'can0' is not a virtual CAN device" in err
+    assert "pass --arm" in err
+    assert "sent " not in capsys.readouterr().out
 
 
 def test_replay_onto_bus_keeps_the_logged_timing_scaled() -> None:
