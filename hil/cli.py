@@ -354,12 +354,21 @@ def _add_emulate(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
     _add_loop_arguments(parser)
     _add_process_arguments(parser)
     _add_record_argument(parser)
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="the drives keep their own clock: a missing SYNC trips their watchdog on time",
+    )
 
 
 def _run_emulate(args: argparse.Namespace) -> int:
     from hil.processes import serve_emulator
 
-    stats = serve_emulator(_recording_config(args), timeout_s=args.timeout_s)  # type: ignore[arg-type]
+    stats = serve_emulator(
+        _recording_config(args),  # type: ignore[arg-type]
+        timeout_s=args.timeout_s,
+        realtime=args.realtime,
+    )
     _print_stats(stats, args.stats_out)
     return EXIT_OK
 

@@ -462,9 +462,7 @@ class ControllerNode:
 
     def _drive_trip(self, port: LegPort, what: str) -> None:
         emcy = self._emcy_text.get(port.leg)
-        self._apply(
-            self.monitor.drive(self.cycle, port.leg, what + (f" ({emcy})" if emcy else ""))
-        )
+        self._apply(self.monitor.drive(self.cycle, port.leg, what + (f" ({emcy})" if emcy else "")))
 
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle

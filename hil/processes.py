@@ -87,8 +87,15 @@ def _close(recorder: McapRecorder | None, tap: FrameRecorder | None, stats: Proc
             stats.extra["recording"] = {"path": str(recorder.path), **tap.stats()}
 
 
-def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
-    """The six drives: answer every SYNC until the run's last cycle has been answered.
+def serve_emulator(
+    cfg: LoopConfig, *, timeout_s: float = 10.0, realtime: bool = False
+) -> ProcessStats:
+    """The six drives: answer every SYNC until the master's NMT stop.
+
+    ``realtime``: the drives keep their own clock as real drives do: once the first SYNC came,
+    every period without one advances the plant itself (``EmulatorNode.idle_period``), so a
+    master that dies or stalls trips the drives' SYNC watchdog (fault, brake, EMCY) on time.
+    Without it the plant advances only per SYNC (lock-step across processes).
 
     With ``cfg.record_path`` every frame the emulator receives and sends is recorded, with the
     plant's ground-truth pose (``/emulator/truth``) and the run metadata."""
@@ -114,6 +121,8 @@ def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
                 tap = FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
             bus = GuardedBus(raw if plan is None else plan.wrap(raw), "retry", tap=tap)
             node.bus = bus  # type: ignore[assignment]
+            if realtime:
+                _serve_realtime(node, bus, setup.period_s, timeout_s, stats)
             while not node.stopped:
                 node.handle(_recv(bus, timeout_s, "emulator waiting for SYNC or commands"))
                 stats.frames_handled += 1
@@ -131,6 +140,32 @@ def serve_emulator(cfg: LoopConfig, *, timeout_s: float = 10.0) -> ProcessStats:
         "transmit": bus.stats(),
     }
     return stats
+
+
+def _serve_realtime(
+    node: Any, bus: GuardedBus, period_s: float, timeout_s: float, stats: ProcessStats
+) -> None:
+    """The drives' own clock: a period after the last SYNC (or idle period) without a new
+    SYNC, run one idle period. Ends at the NMT stop or after ``timeout_s`` without a frame."""
+    due: float | None = None  # when the next SYNC is late (set by the first one)
+    last_frame = time.monotonic()
+    while not node.stopped:
+        now = time.monotonic()
+        if now - last_frame > timeout_s:
+            raise LockstepTimeoutError(f"emulator (realtime): no frame for {timeout_s:g} s")
+        wait = period_s if due is None else max(0.0, due - now)
+        msg = bus.recv(timeout=wait)
+        if msg is not None:
+            last_frame = time.monotonic()
+            cycle = node.cycle
+            node.handle(msg)
+            stats.frames_handled += 1
+            if node.cycle != cycle:  # a SYNC: the next one is due a period (+ margin) later
+                due = time.monotonic() + 1.5 * period_s
+        elif due is not None and time.monotonic() >= due:
+            node.idle_period()
+            stats.extra["idle_periods"] = stats.extra.get("idle_periods", 0) + 1
+            due += period_s
 
 
 NMT_REPEAT_S = 0.1
@@ -196,14 +231,18 @@ def _run_controller_loop(
     ) as raw:
         bus = GuardedBus(raw, "drop" if realtime else "retry", tap=tap)
         node.bus = bus  # type: ignore[assignment]
+        killed = cfg.kill_controller_at_cycle  # tests: the process dies there (no NMT stop)
         if sync_master and realtime:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
-            stats.extra["realtime"] = _realtime_master(node, bus, setup.period_s)  # type: ignore[arg-type]
-            node.stop_network()
+            stats.extra["realtime"] = _realtime_master(node, bus, setup.period_s, killed)  # type: ignore[arg-type]
+            if killed is None:
+                node.stop_network()
         elif sync_master:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
             k = 0
             while not node.finished and k < node.max_cycles:
+                if killed is not None and k >= killed:
+                    break
                 node.send_sync(k)
                 deadline = time.monotonic() + timeout_s
                 while not node.cycle_complete(k):
@@ -216,7 +255,8 @@ def _run_controller_loop(
                     node.handle(msg)
                     stats.frames_handled += 1
                 k += 1
-            node.stop_network()
+            if killed is None:
+                node.stop_network()
         else:
             while not node.stopped:
                 msg = _recv(bus, timeout_s, f"controller legs {list(legs)} waiting")
@@ -247,7 +287,9 @@ def _percentiles_us(values: list[float]) -> dict[str, float]:
     return {"p50": pick(0.5), "p99": pick(0.99), "max": ordered[-1] * 1e6}
 
 
-def _realtime_master(node: ControllerNode, bus: can.BusABC, period_s: float) -> dict[str, Any]:
+def _realtime_master(
+    node: ControllerNode, bus: can.BusABC, period_s: float, killed_at: int | None = None
+) -> dict[str, Any]:
     """Fixed-rate loop with absolute deadlines; returns the per-cycle statistics."""
     lateness: list[float] = []  # SYNC send time minus its deadline
     sync_at: list[tuple[int, float]] = []  # (cycle, SYNC send time)
@@ -257,7 +299,7 @@ def _realtime_master(node: ControllerNode, bus: can.BusABC, period_s: float) -> 
     incomplete = 0
     t0 = time.monotonic() + period_s
     k = 0
-    n = node.max_cycles
+    n = node.max_cycles if killed_at is None else min(node.max_cycles, killed_at)
     while k < n and not node.finished:
         deadline = t0 + k * period_s
         now = time.monotonic()

@@ -144,3 +144,54 @@ def test_realtime_master_statistics_are_consistent() -> None:
     assert rt["sync_lateness_us"]["max"] < 1e6 / rate
     # absolute deadlines: lateness below a period bounds the drift over the run
     assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
+
+
+def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None:
+    """The master stops sending at cycle 40 (as a killed process would: no NMT stop). The
+    realtime emulator's drives count the missing SYNCs on their own clock and fault with an
+    EMCY 0x8100 within drive.sync_timeout_periods (2) of the last SYNC, braking the legs."""
+    from hil.protocol.cia402 import EmcyCode
+
+    channel = f"rt-kill-{uuid.uuid4().hex}"
+    rate = 100.0
+    cfg = LoopConfig(
+        duration_s=1.0,
+        rate_hz=rate,
+        bus=BusConfig("virtual", channel),
+        controller="pid",
+        controller_config={"Kp": 2e4, "Ki": 1e3, "Kd": 2e3},
+        trajectory=HoldTrajectory(paper_trajectory().sample(0.0)[0]),
+        monitor={"tracking": {"limit_m": 0.2}},
+        kill_controller_at_cycle=40,
+    )
+    proto = Protocol.load()
+    emcy_ids = {proto.message(f"EMCY_{leg}").frame_id: leg for leg in range(1, 7)}
+    sync_id = proto.message("SYNC_FD").frame_id
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(cfg, timeout_s=1.0, realtime=True)
+        except BaseException as exc:  # the emulator gives up 1 s after the last frame
+            errors.append(exc)
+
+    with can.Bus(interface="virtual", channel=channel, fd=True) as tap:
+        t = threading.Thread(target=emulate)
+        t.start()
+        run_controller(cfg, realtime=True, timeout_s=20)
+        t.join(30)
+        frames = []
+        while (msg := tap.recv(timeout=0)) is not None:
+            frames.append(msg)
+    assert len(errors) == 1 and isinstance(errors[0], LockstepTimeoutError)
+    syncs = [m for m in frames if m.arbitration_id == sync_id]
+    assert len(syncs) <= 40  # nothing after the "kill"
+    last_sync = syncs[-1].timestamp
+    emcy = [(emcy_ids[m.arbitration_id], m) for m in frames if m.arbitration_id in emcy_ids]
+    assert sorted(leg for leg, _ in emcy) == [1, 2, 3, 4, 5, 6]
+    for _, m in emcy:
+        decoded = proto.decoder().decode(m)
+        assert decoded.ok and decoded.values["error_code"] == EmcyCode.COMMUNICATION  # type: ignore[union-attr]
+        # at most sync_timeout_periods + 1.5 periods of slack after the last SYNC, by the
+        # emulator's own clock
+        assert 0 < m.timestamp - last_sync <= 4 / rate

@@ -12,10 +12,11 @@ identifier) and the rejection counts of one receiving node; every node owns one.
 2. payload length equal to the DBC length (a remote frame has none),
 3. frame format: the CAN FD flag as in the DBC,
 4. E2E CRC with the message's data id,
-5. alive counter (:mod:`hil.protocol.e2e`: a jump of up to ``MAX_LOST`` lost frames is
+5. every signal within the DBC minimum/maximum (before the counter, so that a refused frame
+   never moves the receiver's counter state),
+6. alive counter (:mod:`hil.protocol.e2e`: a jump of up to ``MAX_LOST`` lost frames is
    accepted and counted, a repeat or an older value is rejected as stale, a larger jump is
-   rejected and the receiver resynchronises on it),
-6. every signal within the DBC minimum/maximum.
+   rejected and the receiver resynchronises on it).
 
 A rejected frame is returned as :class:`Rejected`, never as data, and counted per
 :class:`Reason`.
@@ -389,6 +390,19 @@ class Decoder:
         self.rejections[reason] += 1
         return Rejected(reason, msg.arbitration_id, name, detail, msg.timestamp)
 
+    def _out_of_range(
+        self, msg: can.Message, layout: MessageLayout, values: dict[str, Number], bad: str
+    ) -> Rejected:
+        sig = layout.signal(bad)
+        unit = f" {sig.unit}" if sig.unit else ""
+        return self._reject(
+            msg,
+            Reason.OUT_OF_RANGE,
+            layout.name,
+            f"signal '{bad}' = {values[bad]!r}{unit} is outside the DBC range "
+            f"[{sig.minimum}, {sig.maximum}]",
+        )
+
     def decode(self, msg: can.Message) -> Decoded | Rejected:
         """Check and decode one received frame; never raises for a malformed frame."""
         frame_id = msg.arbitration_id
@@ -426,6 +440,8 @@ class Decoder:
                     f"(data id 0x{layout.data_id or 0:04X})",
                 )
             values, bad = codec.unpacker(data)
+            if bad is not None:  # before the counter: a frame refused must not move its state
+                return self._out_of_range(msg, layout, values, bad)
             counter = int(values[COUNTER_SIGNAL])
             last = self._last.get(frame_id)
             if last is None or (counter - last) % 16 != 1:
@@ -456,14 +472,6 @@ class Decoder:
         else:
             values, bad = codec.unpacker(data)
         if bad is not None:
-            sig = layout.signal(bad)
-            unit = f" {sig.unit}" if sig.unit else ""
-            return self._reject(
-                msg,
-                Reason.OUT_OF_RANGE,
-                layout.name,
-                f"signal '{bad}' = {values[bad]!r}{unit} is outside the DBC range "
-                f"[{sig.minimum}, {sig.maximum}]",
-            )
+            return self._out_of_range(msg, layout, values, bad)
         self.accepted += 1
         return Decoded(layout.name, frame_id, layout.leg, values, counter, lost, msg.timestamp)
