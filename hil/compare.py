@@ -147,7 +147,6 @@ def beyond_scenarios(params: PlatformParams) -> list[Scenario]:
             "without a command that cycle (the drive holds its last one), a lost UNIT/COMMAND "
             "frame makes the drive hold and the neighbours use the exchange they hold.",
             frame_loss=FRAME_LOSS,
-            monitor=LOSSY_BUS,
         ),
     ]
 
@@ -244,7 +243,7 @@ def run_compare(
                     cfg,
                     plant_overrides=dict(sc.plant_overrides),
                     frame_loss=sc.frame_loss,
-                    monitor=LOSSY_BUS if sc.frame_loss else {},
+                    monitor={**cfg.monitor, **LOSSY_BUS} if sc.frame_loss else cfg.monitor,
                     frame_loss_seed=FRAME_LOSS_SEED,
                 )
                 jobs_list.append((f"{sc.key}/{name}", cfg))

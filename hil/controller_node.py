@@ -598,11 +598,11 @@ class ControllerNode:
             observed.update(port.observed)
         state: dict[int, tuple[float, float]] = {}
         for leg in range(1, self.leg_count + 1):
-            port = self.ports.get(leg)
-            m = port.measurement if port is not None else observed.get(leg)
+            own = self.ports.get(leg)
+            m = own.measurement if own is not None else observed.get(leg)
             if m is not None:
                 state[leg] = (m.q_m, m.q_dot_m_s)
-                if target is Phase.FAULT and port is not None:
+                if target is Phase.FAULT and own is not None:
                     fastest = max(fastest, abs(m.q_dot_m_s))
             elif row:
                 state[leg] = (row[leg - 1].q_m, row[leg - 1].q_dot_m_s)
@@ -753,7 +753,11 @@ class ControllerNode:
         """INACTIVE: once every port has this cycle's feedback, either activate (every drive
         operation enabled) or send the next handshake controlword to each drive."""
         k = self.cycle
-        if any(p.fed_cycle != k for p in self.ports.values()):
+        if self.finished or any(p.fed_cycle != k for p in self.ports.values()):
+            if self.finished:  # after the stop: keep the drives disabled, never re-enable
+                for port in self.ports.values():
+                    if port.fed_cycle == k:
+                        self._send_passive(port)
             return
         states = [p.drive_state for p in self.ports.values()]
         if all(s is State.OPERATION_ENABLED for s in states):

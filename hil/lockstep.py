@@ -219,6 +219,12 @@ def run_metadata(
         "params_path": "" if cfg.params_path is None else str(cfg.params_path),
         "blend_s": repr(cfg.blend_s),
         "trajectory": "paper" if cfg.trajectory is None else "custom",
+        # safety configuration (hil replay rebuilds the same lifecycle from these)
+        "monitor": repr(dict(cfg.monitor)),
+        "safe_stop": repr(dict(cfg.safe_stop)),
+        "faults": repr(cfg.faults),
+        "stop_at_end": str(cfg.stop_at_end),
+        "dbc_path": "" if cfg.dbc_path is None else str(cfg.dbc_path),
         **extra,
     }
 

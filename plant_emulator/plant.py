@@ -42,6 +42,11 @@ def _vector(name: str, value: ArrayLike, size: int) -> FloatArray:
     return arr.copy()
 
 
+def _kernel_args(d: Dynamics) -> tuple[object, ...]:
+    """The platform constants in the order the compiled kernel takes them."""
+    return (d.base, d.top, d.g, d.m_p, d.inertia_body, d.m_l, d.m_u, d.d_l, d.d_u, d.c0)
+
+
 class Plant:
     """Rigid-body Stewart platform: six leg forces in, pose/twist and leg states out.
 
@@ -78,19 +83,7 @@ class Plant:
         self.substeps = substeps
         self.integrator: Integrator = integrator
         self.backend: Backend = backend
-        d = self.dynamics
-        self._kernel_args = (
-            d.base,
-            d.top,
-            d.g,
-            d.m_p,
-            d.inertia_body,
-            d.m_l,
-            d.m_u,
-            d.d_l,
-            d.d_u,
-            d.c0,
-        )
+        self._kernel_args = _kernel_args(self.dynamics)
         self.time_s = 0.0
         self._pose = np.array(params.home_pose, dtype=float)
         self._twist = np.zeros(6)
@@ -180,19 +173,7 @@ class Plant:
             platform_inertia_kg_m2=inertia * ratio if scale_inertia else inertia,
         )
         dynamics = Dynamics(params)
-        d = dynamics
-        self._kernel_args = (
-            d.base,
-            d.top,
-            d.g,
-            d.m_p,
-            d.inertia_body,
-            d.m_l,
-            d.m_u,
-            d.d_l,
-            d.d_u,
-            d.c0,
-        )
+        self._kernel_args = _kernel_args(dynamics)
         self.params, self.dynamics = params, dynamics
 
     # --- stepping --------------------------------------------------------------------------

@@ -137,3 +137,24 @@ def test_the_legitimate_traffic_is_unchanged(runs: tuple) -> None:  # type: igno
             assert seen == payloads, hex(fid)
     assert np.array_equal(fuzzed.log.pose, clean.log.pose)
     assert np.array_equal(fuzzed.log.force, clean.log.force)
+
+
+def test_with_the_default_monitor_the_polluted_bus_is_stopped() -> None:
+    """The same kind of traffic with the default thresholds: three CRC failures in 1000
+    cycles trip the safe stop, and the run ends in fault with every brake engaged."""
+    protocol = Protocol.load()
+    frames = [
+        f.msg
+        for f in random_frames(5000, 7, protocol=protocol, weights=WEIGHTS)
+        if f.category is not Category.GENUINE
+    ]
+    batches = [frames[i : i + 50] for i in range(0, len(frames), 50)]
+
+    def inject(k: int) -> list[can.Message]:
+        return batches[k] if 10 <= k < len(batches) else []
+
+    run = run_lockstep(LoopConfig(duration_s=DURATION_S), injector=inject)
+    life = run.stats["lifecycle"]
+    assert life[1]["to"] == "stopping" and life[1]["reason"].startswith("crc_failure"), life
+    assert life[-1]["to"] == "fault"
+    assert set(run.stats["drive_states"]) <= {"SWITCH_ON_DISABLED", "FAULT"}

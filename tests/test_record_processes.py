@@ -92,9 +92,9 @@ def test_run_and_emulate_record_every_frame_they_receive_and_send(tmp_path: Path
     assert early <= {nmt_id} | {0x720 + leg for leg in range(1, 7)}
     assert nmt_stop not in missed
     # the controller hears its own frames back too (receive_own_messages): what it received
-    # and what it sent are each on the bus. It stops reading once its commands of the last
-    # cycle are out, i.e. right after the last drive feedback; what it leaves unread is
-    # exactly the bus after that frame: that cycle's heartbeats, its own commands, its NMT
+    # and what it sent are each on the bus. It stops reading when its last cycle is done, so
+    # what it leaves unread is all from the last SYNC on (how much of that it still read
+    # depends on thread scheduling: the emulator runs in another thread): at least its NMT
     # stop and the drives' heartbeats answering it
     ctl_records = _frame_records(ctl_cfg.record_path)  # type: ignore[arg-type]
     got: dict[str, Counter[tuple[int, bytes]]] = {}
@@ -103,14 +103,15 @@ def test_run_and_emulate_record_every_frame_they_receive_and_send(tmp_path: Path
             (r["id"], bytes.fromhex(r["data"])) for r in ctl_records if r["dir"] == direction
         )
         assert got[direction] and not got[direction] - on_the_bus
-    feedback_ids = {PROTOCOL.message(f"FEEDBACK_FD_{leg}").frame_id for leg in range(1, 7)}
-    last_feedback = max(i for i, m in enumerate(seen) if m.arbitration_id in feedback_ids)
-    after = Counter((m.arbitration_id, bytes(m.data)) for m in seen[last_feedback + 1 :])
-    assert on_the_bus - got["rx"] == after
-    assert after[nmt_stop] == 1 and got["tx"][nmt_stop] == 1
-    unit_ids = {PROTOCOL.message(f"UNIT_{leg}").frame_id for leg in range(1, 7)}
-    assert sum(n for (fid, _), n in after.items() if fid in unit_ids) == 6
-    assert ctl.extra["recording"]["frames_received"] == on_bus - sum(after.values())
+    sync_id = PROTOCOL.message("SYNC_FD").frame_id
+    last_sync = max(i for i, m in enumerate(seen) if m.arbitration_id == sync_id)
+    tail = Counter((m.arbitration_id, bytes(m.data)) for m in seen[last_sync:])
+    unread = on_the_bus - got["rx"]
+    assert not unread - tail
+    assert unread[nmt_stop] == 1 and got["tx"][nmt_stop] == 1
+    stopped_beats = [(fid, d) for (fid, d) in unread if 0x701 <= fid <= 0x706 and d == b"\x04"]
+    assert len(stopped_beats) == 6
+    assert ctl.extra["recording"]["frames_received"] == on_bus - sum(unread.values())
     # both processes went through the lifecycle: SYNC cycles = handshake + trajectory + stop
     assert ctl.extra["phase"] == "inactive"
     assert [(t["from"], t["to"]) for t in ctl.extra["lifecycle"]] == [

@@ -263,8 +263,9 @@ def test_replay_checks_the_end_of_run_stop(
 
 
 def test_replay_feeds_the_drives_emcy(tmp_path: Path) -> None:
-    """A drive fault (EMCY) in the log: the replayed controller stops on it like the logged
-    one (same transitions, same commands); without the EMCY frames it reacts otherwise."""
+    """A drive fault in the log: the replayed controller stops on it like the logged one (same
+    transitions, same commands). The EMCY frames are fed too: the trip's reason names the
+    EMCY (the statusword trips, the EMCY is diagnosis); without them it does not."""
     path = tmp_path / "emcy.mcap"
     fault = {"kind": "drive_fault", "leg": 3, "cycle": 50, "code": "over_current"}
     result = run_lockstep(
@@ -285,6 +286,7 @@ def test_replay_feeds_the_drives_emcy(tmp_path: Path) -> None:
         read_log(rewrite_frames(contents, tmp_path / "x.mcap", without))
     )
     assert other.lifecycle != report.lifecycle
+    assert not any("EMCY" in str(t["reason"]) for t in other.lifecycle)
 
 
 # --- DBC version -----------------------------------------------------------------------------
