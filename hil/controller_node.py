@@ -223,6 +223,15 @@ class ControllerNode:
             protocol.message(fb_pattern.format(leg=leg)).frame_id: leg for leg in self.ports
         }
         self._command_watch = [p for p in self.ports.values() if p.desired_all is not None]
+        # the drive states this node watches: the master all six (it ends the run for every
+        # node, so it waits until every drive is braked), another node its own
+        watched = range(1, leg_count + 1) if sync_master else sorted(self.ports)
+        self.watched_states: dict[int, State | None] = dict.fromkeys(watched)
+        self._other_feedback = {
+            protocol.message(fb_pattern.format(leg=leg)).frame_id: leg
+            for leg in watched
+            if leg not in self.ports and not self._feedback_all
+        }
         # remote legs' command frames (another process hosts them): the master waits for them
         self._command_ids = {
             protocol.message((UNIT if fd else COMMAND).format(leg=leg)).frame_id: leg
@@ -256,6 +265,7 @@ class ControllerNode:
             self._nmt_id,
             *self._feedback,
             *self._feedback_all,
+            *self._other_feedback,
             *self._exchange,
             *self._emcy_ids,
         }
@@ -284,7 +294,6 @@ class ControllerNode:
         self.stop_reason = ""
         self._stop_target = Phase.FAULT
         self._stop_phase_cycle = -1
-        self._rest_cycles = 0
         self.finished = False
         self.stop_log: list[tuple[int, str]] = []  # (cycle, stop phase entered)
         self.emcy_received: list[dict[str, int]] = []
@@ -343,7 +352,7 @@ class ControllerNode:
         c = self.monitor.config
         stop_s = (
             c["velocity"]["limit_m_s"] / self.stop_config["decel_m_s2"]
-            + self.stop_config["settle_timeout_s"]
+            + self.stop_config["hold_cycles"] * self.period_s
             + 2 * self.stop_config["quick_stop_timeout_s"]
         )
         return c["enable"]["timeout_cycles"] + self.steps + math.ceil(stop_s / self.period_s) + 20
@@ -425,8 +434,14 @@ class ControllerNode:
             return
         watched = self._feedback_all.get(fid)
         if watched is not None:
+            if watched[0] not in self.ports:
+                self._watch_state(watched[0], result)
             for p in watched[1]:
                 self._on_any_feedback(p, watched[0], result)
+            return
+        other = self._other_feedback.get(fid)
+        if other is not None:
+            self._watch_state(other, result)
             return
         leg = self._command_ids.get(fid)
         if leg is not None and self.sync_master and result.counter is not None:
@@ -463,6 +478,11 @@ class ControllerNode:
     def _drive_trip(self, port: LegPort, what: str) -> None:
         emcy = self._emcy_text.get(port.leg)
         self._apply(self.monitor.drive(self.cycle, port.leg, what + (f" ({emcy})" if emcy else "")))
+
+    def _watch_state(self, leg: int, fb: Decoded) -> None:
+        """Another node's drive: only its state is kept (the master ends the run on it)."""
+        if leg in self.watched_states:
+            self.watched_states[leg] = state_from_statusword(int(fb.values["status"]))
 
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle
@@ -509,15 +529,6 @@ class ControllerNode:
             fed = set(self.ports)  # before activation the enable timeout supervises feedback
         for trip in self.monitor.end_of_cycle(cycle, fed, late, events):
             self._apply(trip)
-        if self.stop_phase in ("ramp", "hold"):
-            rest = self.stop_config["rest_velocity_m_s"]
-            at_rest = all(
-                p.measurement is not None
-                and p.fed_cycle == cycle
-                and abs(p.measurement.q_dot_m_s) < rest
-                for p in self.ports.values()
-            )
-            self._rest_cycles = self._rest_cycles + 1 if at_rest else 0
 
     def _advance_phase(self, cycle: int) -> None:
         """At SYNC ``cycle``: end of the trajectory, progress of a stop, enable timeout."""
@@ -550,18 +561,15 @@ class ControllerNode:
             ramp = self.ramp
             if ramp is not None and cycle > ramp.end_cycle:
                 self.stop_phase = "hold"
-                settled = self._rest_cycles >= cfg["hold_cycles"]
-                overdue = (cycle - ramp.end_cycle) * self.period_s > cfg["settle_timeout_s"]
-                if settled or overdue:
+                if cycle > ramp.end_cycle + cfg["hold_cycles"]:
                     self._enter("quick_stop", cycle)
         elif self.stop_phase == "quick_stop":
-            if all(p.drive_state in _BRAKED for p in self.ports.values()):
+            if self._all_braked():
                 self._complete_stop(cycle)
             elif since_s > cfg["quick_stop_timeout_s"]:
                 self._enter("disable", cycle)
         elif self.stop_phase == "disable" and (
-            all(p.drive_state in _BRAKED for p in self.ports.values())
-            or since_s > (cfg["quick_stop_timeout_s"])
+            self._all_braked() or since_s > cfg["quick_stop_timeout_s"]
         ):
             self._complete_stop(cycle)
 
@@ -570,8 +578,13 @@ class ControllerNode:
         self._stop_phase_cycle = cycle
         self.stop_log.append((cycle, stop_phase))
 
+    def _all_braked(self) -> bool:
+        """Every drive this node watches reports a braked state: the SYNC master watches all
+        six (it ends the run for every node), another node its own."""
+        return all(s in _BRAKED for s in self.watched_states.values())
+
     def _complete_stop(self, cycle: int) -> None:
-        braked = all(p.drive_state in _BRAKED for p in self.ports.values())
+        braked = self._all_braked()
         how = "drives braked" if braked else "drives did not all report braked"
         self.lifecycle.go(
             self._stop_target, cycle, f"stop complete ({how}) after: {self.stop_reason}"
@@ -608,7 +621,6 @@ class ControllerNode:
                 state[leg] = (row[leg - 1].q_m, row[leg - 1].q_dot_m_s)
         decel = self.stop_config["decel_m_s2"]
         self.ramp = Ramp.plan(cycle, self.period_s, state, decel, duration_s=fastest / decel)
-        self._rest_cycles = 0
         self._enter("ramp", cycle)
 
     def _apply(self, trip: Trip | None) -> None:
@@ -645,11 +657,13 @@ class ControllerNode:
             port.stats.feedback_late += 1
             if port.fed_cycle != k:  # too late to control with, but the drive state is news
                 port.drive_state = state_from_statusword(int(fb.values["status"]))
+                self.watched_states[port.leg] = port.drive_state
             return None
         if port.fed_cycle == k:
             return None
         port.fed_cycle = k
         port.drive_state = state_from_statusword(int(fb.values["status"]))
+        self.watched_states[port.leg] = port.drive_state
         m = Measurement(float(fb.values["position_m"]), float(fb.values["velocity_m_s"]))
         port.measurement = m
         if self.phase in (Phase.ACTIVE, Phase.STOPPING):

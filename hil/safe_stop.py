@@ -8,8 +8,10 @@ When a monitor trips with reaction ``safe_stop`` (or the run ends) at cycle ``k0
    legs stay synchronized: ``q^d(t) = q0 + v0 t - v0 t^2 / (2T)`` for ``t < T``, then
    ``q0 + v0 T / 2``. The control law keeps running on this desired trajectory (a law that
    produced NaN or raised is not trusted: that check's reaction is quick stop, no ramp).
-2. **Hold.** After ``T`` the legs hold; once every measured speed is below
-   ``rest_velocity_m_s`` for ``hold_cycles`` cycles (or ``settle_timeout_s`` after ``T``),
+2. **Hold.** After ``T`` the law holds the legs for ``hold_cycles`` cycles. The hold is a fixed
+   time, not gated on measured rest, so that controller nodes hosting different legs go to
+   quick stop at the same cycle; what speed is left (the law's residual motion, mm/s) the
+   drives' own quick-stop ramps take out in a few milliseconds.
 3. **Quick stop.** The controlword quick stop (0x02) goes to every drive with force 0: the
    drive decelerates on its own quick-stop ramp (already at rest here), engages its holding
    brake and reports switch on disabled (quick-stop option code 2). The stop is complete when
@@ -29,9 +31,7 @@ from hil.schema import Field, validate
 
 SCHEMA: dict[str, Any] = {
     "decel_m_s2": Field(float, 2.0, minimum=0.0, exclusive_minimum=True, doc="ramp, m/s^2"),
-    "rest_velocity_m_s": Field(float, 0.01, minimum=0.0, exclusive_minimum=True, doc="m/s"),
-    "hold_cycles": Field(int, 5, minimum=1, doc="cycles at rest before quick stop"),
-    "settle_timeout_s": Field(float, 0.5, minimum=0.0, doc="s after the ramp"),
+    "hold_cycles": Field(int, 5, minimum=1, doc="cycles of hold after the ramp"),
     "quick_stop_timeout_s": Field(float, 0.5, minimum=0.0, doc="s for the drives to brake"),
 }
 
