@@ -295,6 +295,7 @@ class ControllerNode:
         self._stop_target = Phase.FAULT
         self._stop_phase_cycle = -1
         self.finished = False
+        self._final_controlword = CONTROLWORD[Command.DISABLE_VOLTAGE]
         self.stop_log: list[tuple[int, str]] = []  # (cycle, stop phase entered)
         self.emcy_received: list[dict[str, int]] = []
         self._emcy_text: dict[int, str] = {}  # leg -> the last EMCY's description
@@ -584,6 +585,8 @@ class ControllerNode:
         return all(s in _BRAKED for s in self.watched_states.values())
 
     def _complete_stop(self, cycle: int) -> None:
+        if self.stop_phase == "quick_stop":
+            self._final_controlword = CONTROLWORD[Command.QUICK_STOP]
         braked = self._all_braked()
         how = "drives braked" if braked else "drives did not all report braked"
         self.lifecycle.go(
@@ -809,6 +812,10 @@ class ControllerNode:
             return self._handshake_controlword(port)
         if self.stop_phase == "quick_stop":
             return CONTROLWORD[Command.QUICK_STOP]
+        if self.finished:
+            # after the stop: the controlword that ended it (a node hosting some legs may be
+            # done before the master ends the run; the drives stay disabled either way)
+            return self._final_controlword
         return CONTROLWORD[Command.DISABLE_VOLTAGE]
 
     def _send_passive(self, port: LegPort) -> None:

@@ -148,21 +148,21 @@ def test_committed_log_replays_against_the_current_controller(
     out = capsys.readouterr().out
     assert f"replayed {syncs} cycles" in out
     assert f"{len(commands)} command frames compared, 0 differences" in out
-    # the log holds the whole lifecycle: handshake, law (enable operation), quick stop, brake
+    # the log holds the whole lifecycle: handshake, law (enable operation), quick stop (the
+    # drives brake and stay disabled under it until the NMT stop)
     controlwords = {
         int(Protocol.load().codec("UNIT_1").unpacker(bytearray(m.data))[0]["controlword"])
         for m in commands
     }
-    assert {
+    assert controlwords == {
         CONTROLWORD[c]
         for c in (
             Command.SHUTDOWN,
             Command.SWITCH_ON,
             Command.ENABLE_OPERATION,
             Command.QUICK_STOP,
-            Command.DISABLE_VOLTAGE,
         )
-    } <= controlwords
+    }
 
 
 def test_replay_classical_profile(tmp_path: Path) -> None:

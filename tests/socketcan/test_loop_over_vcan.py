@@ -179,6 +179,8 @@ def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> Non
         controller="pid",
         controller_config={"Kp": 2e4, "Ki": 1e3, "Kd": 2e3},
         trajectory=HoldTrajectory(paper_trajectory().sample(0.0)[0]),
+        # these gentle gains sag a few cm before the integral builds up: not this test's subject
+        monitor={"tracking": {"limit_m": 0.2}},
     )
     stats = _forked(
         [
@@ -187,10 +189,18 @@ def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> Non
         ],
         cfg,
     )
-    rt = next(s for s in stats if "master" in s["role"])["extra"]["realtime"]
+    master = next(s for s in stats if "master" in s["role"])
+    rt = master["extra"]["realtime"]
     period_us = 1e6 / REALTIME_HZ
-    # every cycle either ran or was skipped by the documented overrun policy, and counted
-    assert rt["cycles_run"] + rt["cycles_skipped"] == cycles
+    # every SYNC cycle (handshake, trajectory, stop) either ran or was skipped by the
+    # documented overrun policy, and counted
+    assert rt["cycles_run"] + rt["cycles_skipped"] == master["cycles"]
+    life = master["extra"]["lifecycle"]
+    assert life[0]["to"] == "active" and life[-1]["to"] in ("inactive", "fault")
+    if life[-1]["to"] == "inactive":  # the whole trajectory, then the normal stop
+        assert master["cycles"] > cycles and life[-2]["reason"] == "end of run"
+    else:  # overruns in the emulated VM: skipped SYNCs trip the monitor or the drives
+        assert any(r in life[1]["reason"] for r in ("sync_overrun", "feedback", "drive"))
     assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
     # absolute deadlines: the SYNCs are late by less than one period (else they would have
     # been skipped) and the loop ends on its schedule, with no accumulated drift
@@ -212,7 +222,7 @@ def test_kernel_filters_from_the_dbc_wake_a_node_only_for_its_frames(vcan_channe
     proto = setup.protocol
     expected = {
         proto.message(n).frame_id for n in ("NMT", "SYNC_FD", "FEEDBACK_FD_2", "UNIT_1", "UNIT_3")
-    }
+    } | {proto.message(f"EMCY_{leg}").frame_id for leg in range(1, 7)}  # every drive's EMCY
     assert listened == expected
     with (
         can.Bus(
