@@ -25,6 +25,7 @@ import hashlib
 import itertools
 import os
 import random
+import threading
 import time
 import tomllib
 from collections import Counter
@@ -35,6 +36,7 @@ from typing import Any
 
 import can
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from hil.controller_node import ControllerNode, CycleHook
 from hil.controllers.base import (
@@ -92,6 +94,21 @@ def check_socketcan_mtu(channel: str, *, fd: bool) -> None:
         )
 
 
+class OrderedVirtualBus(VirtualBus):
+    """python-can's virtual bus with one global order of frames, as a real bus has.
+
+    ``VirtualBus.send`` copies a frame into each receiver's queue one after another; two
+    threads sending at the same time (the participants of the threaded multi-process tests)
+    can interleave there, so that two receivers see the same two frames in different orders
+    -- which no CAN bus does. Sending under one lock per process restores a single order."""
+
+    _send_lock = threading.Lock()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        with OrderedVirtualBus._send_lock:
+            super().send(msg, timeout)
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one)."""
@@ -120,6 +137,8 @@ class BusConfig:
             # would end a lock-step drain early. Filters only save wake-ups where a kernel
             # applies them (SocketCAN); here every node checks identifiers itself anyway.
             can_filters = None
+        if self.interface == "virtual":
+            return OrderedVirtualBus(channel=channel, can_filters=can_filters, **kwargs)
         return can.Bus(interface=self.interface, channel=channel, can_filters=can_filters, **kwargs)
 
 

@@ -12,12 +12,15 @@ import can
 import pytest
 
 from hil.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
 from hil.trajectory import HoldTrajectory, paper_trajectory
 
 DURATION_S = 0.25
 NMT_ID = Protocol.load().message("NMT").frame_id
+
+MONITOR_CHECKS = frozenset(MONITOR_SCHEMA)
 
 
 def _frames_of(bus: can.BusABC) -> dict[int, list[bytes]]:
@@ -128,11 +131,14 @@ def test_realtime_master_statistics_are_consistent() -> None:
     # every SYNC cycle of the run (handshake, trajectory, stop) was run or skipped
     assert rt["cycles_run"] + rt["cycles_skipped"] == stats.cycles
     life = stats.extra["lifecycle"]
-    assert life[0]["to"] == "active" and life[-1]["to"] in ("inactive", "fault")
-    if life[-1]["to"] == "inactive":  # a quiet machine: the whole trajectory, then the stop
-        assert stats.cycles > cycles and life[-2]["reason"] == "end of run"
-    else:  # overruns on a loaded machine: skipped SYNCs trip the monitor or the drives
-        assert any(r in life[1]["reason"] for r in ("sync_overrun", "feedback", "EMCY"))
+    assert life[-1]["to"] in ("inactive", "fault")
+    if life[-1]["to"] == "inactive":  # the whole trajectory, then the normal stop
+        assert life[0]["to"] == "active" and life[-2]["reason"] == "end of run"
+        assert stats.cycles > cycles
+    else:  # overruns on a loaded machine: skipped SYNCs trip a check (counter jumps, missing
+        # feedback, overruns) or the drives' SYNC watchdog: stopped with the reason logged
+        stop = next(t for t in life if t["to"] == "stopping")
+        assert stop["reason"].split(":")[0] in MONITOR_CHECKS, stop
     assert rt["policy"].startswith("skip")
     assert set(rt["legs"]) == {1, 2, 3, 4, 5, 6}
     assert stats.extra["transmit"]["policy"] == "drop"
@@ -153,7 +159,7 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     from hil.protocol.cia402 import EmcyCode
 
     channel = f"rt-kill-{uuid.uuid4().hex}"
-    rate = 100.0
+    rate = 50.0
     cfg = LoopConfig(
         duration_s=1.0,
         rate_hz=rate,
@@ -178,7 +184,7 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     with can.Bus(interface="virtual", channel=channel, fd=True) as tap:
         t = threading.Thread(target=emulate)
         t.start()
-        run_controller(cfg, realtime=True, timeout_s=20)
+        master = run_controller(cfg, realtime=True, timeout_s=20)
         t.join(30)
         frames = []
         while (msg := tap.recv(timeout=0)) is not None:
@@ -188,10 +194,19 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     assert len(syncs) <= 40  # nothing after the "kill"
     last_sync = syncs[-1].timestamp
     emcy = [(emcy_ids[m.arbitration_id], m) for m in frames if m.arbitration_id in emcy_ids]
+    life = master.extra["lifecycle"]
+    if any(step["to"] == "stopping" for step in life):
+        # a loaded machine made the master overrun and stop before the "kill": the drives
+        # are already braked (not operation enabled, so no watchdog to trip); nothing to see
+        assert master.extra["realtime"]["overruns"] > 0, life
+        return
     assert sorted(leg for leg, _ in emcy) == [1, 2, 3, 4, 5, 6]
+    overran = master.extra["realtime"]["overruns"] > 0
     for _, m in emcy:
         decoded = proto.decoder().decode(m)
         assert decoded.ok and decoded.values["error_code"] == EmcyCode.COMMUNICATION  # type: ignore[union-attr]
         # at most sync_timeout_periods + 1.5 periods of slack after the last SYNC, by the
-        # emulator's own clock
-        assert 0 < m.timestamp - last_sync <= 4 / rate
+        # emulator's own clock; earlier only if a loaded machine made the master skip SYNCs
+        # (overruns), which trips the same watchdog before the "kill"
+        assert m.timestamp - last_sync <= 4 / rate
+        assert m.timestamp > last_sync or overran

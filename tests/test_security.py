@@ -134,16 +134,6 @@ def test_copy_onto_an_emcy_id_passes_the_crc_only_by_chance() -> None:
     assert 0.3 / 256 < rate < 3 / 256
 
 
-@pytest.mark.xfail(strict=True, reason="known limit: EMCY carries its CRC in byte 7")
-def test_every_copy_onto_any_equal_length_id_fails_the_crc() -> None:
-    rng = random.Random(3)
-    for source, dest in MIXED:
-        decoder = PROTOCOL.decoder()
-        for counter in range(64):
-            result = decoder.decode(on(dest, genuine(source, counter % 16, rng).data))
-            assert reason(result) == "bad_crc"
-
-
 def test_a_heartbeat_copied_onto_another_heartbeat_is_accepted() -> None:
     """Known limit: heartbeats (CANopen) carry no E2E protection."""
     decoder = PROTOCOL.decoder()

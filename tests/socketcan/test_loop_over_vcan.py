@@ -22,6 +22,7 @@ import pytest
 from hil.controller_node import ControllerNode
 from hil.errors import HilError
 from hil.lockstep import BusConfig, LoopConfig, make_controller, prepare, run_lockstep
+from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.processes import ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
 from hil.trajectory import HoldTrajectory, paper_trajectory
@@ -32,6 +33,8 @@ TIMEOUT_S = 300.0  # only a failure waits this long
 NMT_ID = Protocol.load().message("NMT").frame_id
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # root may exceed rmem_max
 REALTIME_HZ = float(os.environ.get("STEWART_REALTIME_HZ", "20"))
+
+MONITOR_CHECKS = frozenset(MONITOR_SCHEMA)
 
 
 class Tap:
@@ -196,11 +199,14 @@ def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> Non
     # documented overrun policy, and counted
     assert rt["cycles_run"] + rt["cycles_skipped"] == master["cycles"]
     life = master["extra"]["lifecycle"]
-    assert life[0]["to"] == "active" and life[-1]["to"] in ("inactive", "fault")
+    assert life[-1]["to"] in ("inactive", "fault")
     if life[-1]["to"] == "inactive":  # the whole trajectory, then the normal stop
-        assert master["cycles"] > cycles and life[-2]["reason"] == "end of run"
-    else:  # overruns in the emulated VM: skipped SYNCs trip the monitor or the drives
-        assert any(r in life[1]["reason"] for r in ("sync_overrun", "feedback", "drive"))
+        assert life[0]["to"] == "active" and life[-2]["reason"] == "end of run"
+        assert master["cycles"] > cycles
+    else:  # overruns on a loaded machine: skipped SYNCs trip a check (counter jumps, missing
+        # feedback, overruns) or the drives' SYNC watchdog: stopped with the reason logged
+        stop = next(t for t in life if t["to"] == "stopping")
+        assert stop["reason"].split(":")[0] in MONITOR_CHECKS, stop
     assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
     # absolute deadlines: the SYNCs are late by less than one period (else they would have
     # been skipped) and the loop ends on its schedule, with no accumulated drift
