@@ -384,7 +384,7 @@ class ControllerNode:
     def handle(self, msg: can.Message) -> None:
         """React to one received frame; a bad or unexpected frame is counted, never raised."""
         fid = msg.arbitration_id
-        if fid not in self._listened or msg.is_error_frame or msg.is_extended_id:
+        if fid not in self._listened:  # (an extended or error frame on a listened id: decoder)
             if not msg.is_rx and not msg.is_error_frame:
                 self.own_echoes += 1  # our own frame back (receive_own_messages): not news
                 return
@@ -950,7 +950,12 @@ class ControllerNode:
         k = self.cycle
         port.done_cycle = k
         monitor = self.monitor
-        self._apply(monitor.command(k, port.leg, force, measurement.q_m, desired.q_m))
+        if (  # the common case costs two comparisons; the monitor counts the rest
+            math.fabs(force) >= monitor.force_limit_n
+            or monitor.saturated_legs
+            or math.fabs(measurement.q_m - desired.q_m) > monitor.tracking_limit_m
+        ):
+            self._apply(monitor.command(k, port.leg, force, measurement.q_m, desired.q_m))
         if k % self._gain_every == 0:
             self._apply(monitor.gains(k, port.leg, port.unit.state()))
         clipped = self._clip(force, self.force_limit_n, port, "force")

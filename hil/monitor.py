@@ -94,7 +94,7 @@ SCHEMA: dict[str, Any] = {
         "D_M_hat_max": Field(float, 10.0, minimum=0.0, exclusive_minimum=True, doc="kg"),
         "D_C_hat_max": Field(float, 10.0, minimum=0.0, exclusive_minimum=True, doc="kg/s"),
         "D_G_hat_max": Field(float, 2000.0, minimum=0.0, exclusive_minimum=True, doc="N"),
-        "every_cycles": Field(int, 1, minimum=1, doc="check the gains every N cycles"),
+        "every_cycles": Field(int, 10, minimum=1, doc="check the gains every N cycles"),
         "reaction": _reaction(),
     },
     "sync_overrun": _window(5, "SYNC overruns in the window"),
@@ -160,6 +160,8 @@ class Monitor:
         self.counts: Counter[str] = Counter()
         self._missing = dict.fromkeys(legs, 0)
         self._saturated = dict.fromkeys(legs, 0)
+        self.saturated_legs: set[int] = set()  # legs at the force limit in the last command
+        self.tracking_limit_m: float = c["tracking"]["limit_m"]
         self._inconsistent = dict.fromkeys(legs, 0)
         self._last: dict[int, tuple[int, float, float]] = {}
         self._windows = {
@@ -212,6 +214,7 @@ class Monitor:
         """The law's (unclipped) force and the tracking error of this cycle."""
         if abs(force_n) >= self.force_limit_n:
             self._saturated[leg] += 1
+            self.saturated_legs.add(leg)
             n = self.config["force"]["cycles"]
             if self._saturated[leg] >= n:
                 return self._trip(
@@ -223,7 +226,8 @@ class Monitor:
                 )
         else:
             self._saturated[leg] = 0
-        limit = self.config["tracking"]["limit_m"]
+            self.saturated_legs.discard(leg)
+        limit = self.tracking_limit_m
         if abs(q_m - qd_m) > limit:
             return self._trip(
                 "tracking",

@@ -53,13 +53,21 @@ _DECODE_ORDER = (
 )
 
 
-def state_from_statusword(statusword: int) -> State | None:
-    """The state a statusword reports; ``None`` for a combination CiA 402 does not define."""
+def _decode(statusword: int) -> State | None:
     for state in _DECODE_ORDER:
         mask, value = state.value
         if statusword & mask == value:
             return state
     return None
+
+
+_BY_LOW_BYTE = tuple(_decode(sw) for sw in range(256))
+
+
+def state_from_statusword(statusword: int) -> State | None:
+    """The state a statusword reports; ``None`` for a combination CiA 402 does not define
+    (the masks only look at the low byte: a table of its 256 values, for the 1 kHz path)."""
+    return _BY_LOW_BYTE[statusword & 0xFF]
 
 
 def statusword(state: State, *, warning: bool = False) -> int:
