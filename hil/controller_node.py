@@ -223,9 +223,10 @@ class ControllerNode:
             protocol.message(fb_pattern.format(leg=leg)).frame_id: leg for leg in self.ports
         }
         self._command_watch = [p for p in self.ports.values() if p.desired_all is not None]
-        # the drive states this node watches: the master all six (it ends the run for every
-        # node, so it waits until every drive is braked), another node its own
-        watched = range(1, leg_count + 1) if sync_master else sorted(self.ports)
+        # every node watches all six drives' states: a drive that leaves operation enabled
+        # stops every controller process (one that hosts other legs too), and the master ends
+        # the run only when every drive is braked
+        watched = range(1, leg_count + 1)
         self.watched_states: dict[int, State | None] = dict.fromkeys(watched)
         self._other_feedback = {
             protocol.message(fb_pattern.format(leg=leg)).frame_id: leg
@@ -481,9 +482,22 @@ class ControllerNode:
         self._apply(self.monitor.drive(self.cycle, port.leg, what + (f" ({emcy})" if emcy else "")))
 
     def _watch_state(self, leg: int, fb: Decoded) -> None:
-        """Another node's drive: only its state is kept (the master ends the run on it)."""
-        if leg in self.watched_states:
-            self.watched_states[leg] = state_from_statusword(int(fb.values["status"]))
+        """A drive another node commands: its state is kept (the master ends the run on it)
+        and, while active, one that leaves operation enabled stops this node too."""
+        state = state_from_statusword(int(fb.values["status"]))
+        previous = self.watched_states.get(leg)
+        self.watched_states[leg] = state
+        if (
+            self.phase is Phase.ACTIVE
+            and previous is State.OPERATION_ENABLED
+            and state is not State.OPERATION_ENABLED
+        ):
+            label = state.label if state else "undefined"
+            self._apply(
+                self.monitor.drive(
+                    self.cycle, leg, f"drive (of another node) left operation enabled: now {label}"
+                )
+            )
 
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle

@@ -37,10 +37,12 @@ def _from_first_sync(frames: dict[int, list[bytes]]) -> dict[int, list[bytes]]:
 
 
 def _threaded(
-    profile: str, splits: list[tuple[tuple[int, ...], bool]]
+    profile: str, splits: list[tuple[tuple[int, ...], bool]], **extra: Any
 ) -> tuple[dict[int, list[bytes]], list[ProcessStats]]:
     channel = f"mp-{uuid.uuid4().hex}"
-    cfg = LoopConfig(duration_s=DURATION_S, profile=profile, bus=BusConfig("virtual", channel))
+    cfg = LoopConfig(
+        duration_s=DURATION_S, profile=profile, bus=BusConfig("virtual", channel), **extra
+    )
     results: list[Any] = []
     errors: list[BaseException] = []
 
@@ -89,6 +91,25 @@ def test_controller_split_over_two_loops_gives_the_same_payloads(profile: str) -
     assert _from_first_sync(frames) == _from_first_sync(reference)
     emu = next(s for s in stats if s.role == "emulator")
     assert emu.extra["missing_commands"] == {}
+
+
+def test_a_drive_fault_under_one_controller_process_stops_the_other_too() -> None:
+    """Legs 4-6 in another process than the SYNC master: drive 5 faults; the process hosting
+    it stops on its statusword, and the master, watching every drive's state, stops too."""
+    faults = {
+        "seed": 1,
+        "fault": [{"kind": "drive_fault", "leg": 5, "cycle": 100, "code": "over_current"}],
+    }
+    _, stats = _threaded("fd-1M-8M", [((1, 2, 3), True), ((4, 5, 6), False)], faults=faults)
+    nodes = {s.role: s.extra["lifecycle"] for s in stats if s.role != "emulator"}
+    assert set(nodes) == {"controller (SYNC master)", "controller"}
+    for life in nodes.values():
+        stop = next(step for step in life if step["to"] == "stopping")
+        assert stop["cycle"] == 100 and "leg 5" in stop["reason"], stop
+        assert life[-1]["to"] == "fault"
+    assert "of another node" in nodes["controller (SYNC master)"][1]["reason"]
+    emu = next(s for s in stats if s.role == "emulator")
+    assert set(emu.extra["drive_states"]) <= {"SWITCH_ON_DISABLED", "FAULT"}
 
 
 def test_a_participant_alone_stops_with_a_clear_error() -> None:

@@ -228,7 +228,9 @@ def test_kernel_filters_from_the_dbc_wake_a_node_only_for_its_frames(vcan_channe
     proto = setup.protocol
     expected = {
         proto.message(n).frame_id for n in ("NMT", "SYNC_FD", "FEEDBACK_FD_2", "UNIT_1", "UNIT_3")
-    } | {proto.message(f"EMCY_{leg}").frame_id for leg in range(1, 7)}  # every drive's EMCY
+    } | {  # every drive's EMCY and state (a node stops when any drive leaves operation enabled)
+        proto.message(f"{m}_{leg}").frame_id for m in ("EMCY", "FEEDBACK_FD") for leg in range(1, 7)
+    }
     assert listened == expected
     with (
         can.Bus(
