@@ -333,6 +333,7 @@ def _realtime_master(
             busy += time.perf_counter() - t
         if not node.cycle_complete(k):
             incomplete += 1
+            node.on_deadline()  # close the cycle with what arrived (as lock-step does)
         compute.append(busy)
         k += 1
     # drift: the slope of SYNC time over cycle number, against the period (least squares)

@@ -321,3 +321,72 @@ def test_replay_of_a_log_onto_vcan_puts_every_frame_back_in_order(vcan_channel: 
         if m.arbitration_id != NMT_ID:
             expected.setdefault(m.arbitration_id, []).append(bytes(m.data))
     assert frames == expected
+
+
+def test_sigkill_of_the_controller_process_faults_every_drive_on_its_own_clock(
+    vcan_channel: str, tmp_path: Any
+) -> None:
+    """`hil emulate --realtime` and `hil run --realtime` as real processes; the controller is
+    killed with SIGKILL right after it went active. The drives keep their own clock: each
+    faults on its SYNC watchdog (drive.sync_timeout_periods = 2) and says so with EMCY 0x8100."""
+    import signal
+    import time
+
+    rate_hz = 5.0  # the emulated guest runs the braked plant in plain Python: slow periods
+    start = paper_trajectory().sample(0.0)[0]
+    csv = tmp_path / "hold.csv"
+    row = ",".join(repr(float(v)) for v in start)
+    csv.write_text(f"t,X,Y,Z,alpha,beta,gamma\n0.0,{row}\n100.0,{row}\n", encoding="ascii")
+    config = tmp_path / "run.toml"
+    config.write_text("[monitor]\ntracking = { limit_m = 0.2 }\n", encoding="ascii")
+    common = [
+        "--interface", "socketcan", "--channel", vcan_channel, "--rate-hz", str(rate_hz),
+        "--duration-s", "60", "--controller", "pid", "--set", "Kp=20000", "--set", "Ki=1000",
+        "--set", "Kd=2000", "--trajectory", str(csv), "--config", str(config),
+    ]  # fmt: skip
+    proto = Protocol.load()
+    emcy_ids = {proto.message(f"EMCY_{leg}").frame_id: leg for leg in range(1, 7)}
+    unit_1 = proto.message("UNIT_1").frame_id
+    with can.Bus(interface="socketcan", channel=vcan_channel, fd=True) as bus:
+        emulator = subprocess.Popen(
+            [sys.executable, "-m", "hil", "emulate", "--realtime", "--timeout-s", "300", *common],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        controller = subprocess.Popen(
+            [sys.executable, "-m", "hil", "run", "--realtime", "--timeout-s", "60", *common],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        forces = 0
+        give_up = time.monotonic() + TIMEOUT_S
+        # kill right after the first force: the drives are operation enabled (their SYNC
+        # watchdog armed) and the gentle law has not moved the legs yet
+        while forces < 1 and time.monotonic() < give_up:
+            msg = bus.recv(timeout=1.0)
+            if msg is not None and msg.arbitration_id == unit_1:
+                decoded = proto.decoder().decode(msg)
+                forces += decoded.ok and decoded.values["force_n"] != 0.0  # type: ignore[union-attr]
+        if forces < 1:
+            controller.kill()
+            emulator.kill()
+            pytest.fail(
+                "the controller never became active:\n"
+                f"{controller.communicate()[0]}\n{emulator.communicate()[0]}"
+            )
+        controller.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        seen: dict[int, float] = {}
+        while len(seen) < 6 and time.monotonic() - killed < 30.0:
+            msg = bus.recv(timeout=1.0)
+            if msg is not None and msg.arbitration_id in emcy_ids:
+                decoded = proto.decoder().decode(msg)
+                assert decoded.ok and decoded.values["error_code"] == 0x8100  # type: ignore[union-attr]
+                seen.setdefault(emcy_ids[msg.arbitration_id], time.monotonic() - killed)
+        controller.wait(10)
+        emulator.send_signal(signal.SIGTERM)  # its drives are faulted; it would wait 300 s
+        out_e, _ = emulator.communicate(timeout=60)
+    assert controller.returncode == -signal.SIGKILL
+    assert emulator.returncode == 143, out_e  # the documented exit status on SIGTERM
+    assert sorted(seen) == [1, 2, 3, 4, 5, 6], (seen, out_e)
+    # 2 periods of watchdog + 1.5 of supervisor slack, plus the (13x slower) guest's latency
+    print(f"EMCY after SIGKILL, s: {seen}")
+    assert max(seen.values()) < 10 / rate_hz
