@@ -6,7 +6,7 @@ A bus is *safe* (no real drive can receive a frame) when it is
 * ``socketcan`` on a virtual CAN device: a ``vcan`` (or ``vxcan`` tunnel) network device.
 
 Anything else -- ``socketcan`` on ``can0``, ``pcan``, ``kvaser``, ``ixxat``, ``slcan``,
-``gs_usb``, ``udp_multicast``, ... -- is refused with :class:`~hil.errors.ConfigError` unless
+``gs_usb``, ... -- is refused with :class:`~hil.errors.ConfigError` unless
 the operator passed :data:`ARM_OPTION`.
 
 How a SocketCAN channel is recognised as virtual (both must hold; fail closed otherwise):

@@ -546,10 +546,8 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
 
     if args.channel is None:
         raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
-    from hil.arming import check_arming
-
     # the log holds command frames (controlwords, forces): onto a real rig they move drives
-    check_arming(args.interface, args.channel, armed=args.arm)
+    _check_armed(args)
     chosen = select_frames(
         frames,
         Protocol.load(),

@@ -186,7 +186,6 @@ class ControllerNode:
         self.cycle = -1
         self.rejected: list[str] = []
         self.rejections: Counter[str] = Counter()
-        self.unexpected = 0
         self.own_echoes = 0
         force_sig = protocol.message((UNIT if fd else COMMAND).format(leg=1)).signal("force_n")
         self.force_limit_n = min(force_limit_n, float(force_sig.maximum), -float(force_sig.minimum))
@@ -304,6 +303,11 @@ class ControllerNode:
         self._overruns = 0
         self._gain_every = int(self.monitor.config["gains"]["every_cycles"])
 
+    @property
+    def unexpected(self) -> int:
+        """Frames on identifiers this node does not listen to (not its own echoes)."""
+        return self.rejections["not_subscribed"]
+
     # --- bus plumbing ------------------------------------------------------------------------
     def can_filters(self) -> list[dict[str, int]]:
         """Kernel filters: NMT, own feedback (every leg's for a ``needs_all_feedback`` unit),
@@ -389,7 +393,6 @@ class ControllerNode:
             if not msg.is_rx and not msg.is_error_frame:
                 self.own_echoes += 1  # our own frame back (receive_own_messages): not news
                 return
-            self.unexpected += 1
             self.rejections["not_subscribed"] += 1
             return
         result = self.decoder.decode(msg)

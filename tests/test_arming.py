@@ -101,7 +101,7 @@ def test_non_can_device_and_missing_channel_are_refused(sysfs: Path) -> None:
 
 @pytest.mark.parametrize(
     ("interface", "channel"),
-    [("pcan", "PCAN_USBBUS1"), ("kvaser", "0"), ("ixxat", "0"), ("udp_multicast", None)],
+    [("pcan", "PCAN_USBBUS1"), ("kvaser", "0"), ("ixxat", "0"), ("slcan", "/dev/ttyACM0")],
 )
 def test_hardware_interfaces_are_refused_unless_armed(
     sysfs: Path, interface: str, channel: str | None
