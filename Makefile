@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record clean
+.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record bench-realtime clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -39,6 +39,10 @@ bench-codec: $(STAMP)
 
 bench-record: $(STAMP)
 	$(BIN)/python -m benchmarks.record_bench
+
+# BENCH_ARGS, e.g. make bench-realtime BENCH_ARGS="--load --levers"
+bench-realtime: $(STAMP)
+	$(BIN)/python -m benchmarks.realtime_bench $(BENCH_ARGS)
 
 bench-plant: $(STAMP)
 	$(BIN)/python -m benchmarks.plant_bench

@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from hil.errors import HilError
+from hil.errors import ConfigError, HilError
 from hil.protocol.busload import bus_load, format_report
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import load_profile, shipped_profile_names
@@ -236,6 +236,11 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    _add_realtime_arguments(
+        parser,
+        flag_help="wall-clock time at the profile's rate (emulator in a thread of this "
+        "process); adds the realtime statistics and latency.png",
+    )
     _add_loop_arguments(parser)
     _add_arm_argument(parser)
 
@@ -246,7 +251,17 @@ def _run_demo(args: argparse.Namespace) -> int:
     from hil.demo import run_demo
 
     _check_armed(args)
-    run_demo(_loop_config(args), Path(args.out), plots=not args.no_plots)  # type: ignore[arg-type]
+    options = _realtime_options(args) if args.realtime else None
+    out = run_demo(
+        _loop_config(args),  # type: ignore[arg-type]
+        Path(args.out),
+        plots=not args.no_plots,
+        realtime=options,  # type: ignore[arg-type]
+    )
+    if args.realtime and out["stats"].get("phase") != "inactive":
+        trips = out["stats"].get("monitor_trips") or ["never became active"]
+        print(f"hil demo: the realtime run stopped on a trip: {trips[0]}", file=sys.stderr)
+        return EXIT_PROBLEM
     return EXIT_OK
 
 
@@ -293,10 +308,34 @@ def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         action="store_false",
         help="another controller process sends the SYNC (split controller)",
     )
-    parser.add_argument("--realtime", action="store_true", help="fixed-rate wall-clock loop")
+    _add_realtime_arguments(parser, flag_help="fixed-rate wall-clock loop")
     _add_process_arguments(parser)
     _add_record_argument(parser)
     _add_arm_argument(parser)
+
+
+def _add_realtime_arguments(parser: argparse.ArgumentParser, *, flag_help: str) -> None:
+    parser.add_argument("--realtime", action="store_true", help=flag_help)
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="with --realtime: SCHED_FIFO priority 1..99 (needs root or CAP_SYS_NICE)",
+    )
+    parser.add_argument(
+        "--cpu",
+        metavar="LIST",
+        help="with --realtime: pin the process to these CPUs, e.g. 1 or 0-1",
+    )
+
+
+def _realtime_options(args: argparse.Namespace) -> object:
+    from hil.realtime import RealtimeOptions, parse_cpu_list
+
+    if not args.realtime and (args.rt_priority is not None or args.cpu is not None):
+        raise ConfigError("--rt-priority and --cpu need --realtime")
+    cpus = parse_cpu_list(args.cpu) if args.cpu is not None else None
+    return RealtimeOptions(rt_priority=args.rt_priority, cpus=cpus)
 
 
 def _add_record_argument(parser: argparse.ArgumentParser) -> None:
@@ -330,12 +369,14 @@ def _run_run(args: argparse.Namespace) -> int:
     from hil.processes import run_controller
 
     _check_armed(args)
+    options = _realtime_options(args)
     stats = run_controller(
         _recording_config(args),  # type: ignore[arg-type]
         legs=args.legs,
         sync_master=args.sync_master,
         timeout_s=args.timeout_s,
         realtime=args.realtime,
+        options=options,  # type: ignore[arg-type]
     )
     _print_stats(stats, args.stats_out)
     return EXIT_OK
@@ -354,20 +395,20 @@ def _add_emulate(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
     _add_loop_arguments(parser)
     _add_process_arguments(parser)
     _add_record_argument(parser)
-    parser.add_argument(
-        "--realtime",
-        action="store_true",
-        help="the drives keep their own clock: a missing SYNC trips their watchdog on time",
+    _add_realtime_arguments(
+        parser, flag_help="the drives keep their own clock: a missing SYNC trips their watchdog"
     )
 
 
 def _run_emulate(args: argparse.Namespace) -> int:
     from hil.processes import serve_emulator
 
+    options = _realtime_options(args)
     stats = serve_emulator(
         _recording_config(args),  # type: ignore[arg-type]
         timeout_s=args.timeout_s,
         realtime=args.realtime,
+        options=options,  # type: ignore[arg-type]
     )
     _print_stats(stats, args.stats_out)
     return EXIT_OK

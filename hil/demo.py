@@ -7,9 +7,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.lockstep import LoopConfig, RunResult, run_lockstep
+from hil.lockstep import LoopConfig, RunResult, prepare, run_lockstep
 from hil.metrics import PAPER_TABLE2, comparison_markdown, within_factor
-from hil.plots import write_figures
+from hil.plots import write_figures, write_latency_histogram
+from hil.realtime import RealtimeOptions, realtime_summary
+from hil.realtime_run import RealtimeResult, run_realtime
 
 TARGET_FACTOR = 2.0
 
@@ -18,16 +20,31 @@ def write_results(path: Path, tables: dict[str, dict[str, float]]) -> None:
     path.write_text(json.dumps(tables, indent=2, sort_keys=False) + "\n", encoding="utf-8")
 
 
-def run_demo(cfg: LoopConfig, out_dir: Path, *, plots: bool = True) -> dict[str, Any]:
-    """Run, then write results.json, the MCAP log, the figures and a summary; returns figures."""
+def run_demo(
+    cfg: LoopConfig,
+    out_dir: Path,
+    *,
+    plots: bool = True,
+    realtime: RealtimeOptions | None = None,
+) -> dict[str, Any]:
+    """Run, then write results.json, the MCAP log, the figures and a summary; returns figures.
+
+    ``realtime``: run in wall-clock time (:func:`hil.realtime_run.run_realtime`) instead of
+    lock-step; stats.json then holds the realtime statistics and ``latency.png`` the cycle
+    latency histograms."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.record_path is None:
         cfg.record_path = out_dir / "run.mcap"
     t0 = time.perf_counter()
-    result: RunResult = run_lockstep(cfg)
+    if realtime is None:
+        result: RunResult | RealtimeResult = run_lockstep(cfg)
+        profile = result.profile
+    else:
+        result = run_realtime(cfg, realtime)
+        profile = prepare(cfg).profile
     wall_run = time.perf_counter() - t0
     name = cfg.controller
-    short = result.log.t_s[-1] < 1.0 - 1e-12  # Table 2 starts at t = 1 s
+    short = len(result.log.t_s) == 0 or result.log.t_s[-1] < 1.0 - 1e-12  # Table 2: t >= 1 s
     table = {} if short else result.log.table2()
     write_results(out_dir / "results.json", {name: table})
     paper = None if short else PAPER_TABLE2.get(name)
@@ -37,18 +54,29 @@ def run_demo(cfg: LoopConfig, out_dir: Path, *, plots: bool = True) -> dict[str,
         else comparison_markdown({name: table})
     )
     (out_dir / "table2.md").write_text(md + "\n", encoding="utf-8")
-    figures = write_figures({name: result.log}, out_dir) if plots else []
+    figures = write_figures({name: result.log}, out_dir) if plots and not short else []
+    if plots and isinstance(result, RealtimeResult):
+        figures.append(write_latency_histogram(result.histograms(), out_dir / "latency.png"))
     stats = dict(result.stats)
     stats["wall_run_s"] = round(wall_run, 3)
     stats["wall_total_s"] = round(time.perf_counter() - t0, 3)
-    stats["profile"] = result.profile.name
-    stats["rate_hz"] = result.profile.rate_hz
+    stats["profile"] = profile.name
+    stats["rate_hz"] = profile.rate_hz
     (out_dir / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
-    print(
-        f"controller {name}, profile {result.profile.name} at {result.profile.rate_hz:g} Hz, "
-        f"{stats['cycles']} cycles, {stats['frames_on_bus']} frames on the bus, "
-        f"{stats['frames_recorded']} recorded"
-    )
+    if isinstance(result, RealtimeResult):
+        rec = stats.get("recording") or {}
+        print(
+            f"controller {name}, profile {profile.name} at {profile.rate_hz:g} Hz in wall-clock "
+            f"time, {stats['cycles']} trajectory cycles, {rec.get('frames_recorded', 0)} "
+            "frames recorded"
+        )
+        print(realtime_summary(stats["realtime"]))
+    else:
+        print(
+            f"controller {name}, profile {profile.name} at {profile.rate_hz:g} Hz, "
+            f"{stats['cycles']} cycles, {stats['frames_on_bus']} frames on the bus, "
+            f"{stats['frames_recorded']} recorded"
+        )
     sync_cycles = stats.get("sync_cycles")
     if sync_cycles is not None:  # the lifecycle: enable handshake, trajectory, stop
         print(

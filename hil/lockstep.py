@@ -122,7 +122,11 @@ class BusConfig:
         fd: bool,
         can_filters: list[dict[str, Any]] | None = None,
         receive_own_messages: bool = False,
+        wall_clock: bool = False,
     ) -> can.BusABC:
+        """Open one participant's bus. ``wall_clock`` (realtime runs): python-can's virtual
+        bus stamps each frame with the wall time it was sent, as a kernel stamps received
+        frames; otherwise it keeps the simulated time stamps the nodes set (lock-step)."""
         channel = self.channel
         if channel is None:
             channel = f"stewart-hil-{os.getpid()}-{next(_channel_ids)}"
@@ -131,7 +135,7 @@ class BusConfig:
             check_socketcan_mtu(channel, fd=fd)
         kwargs: dict[str, Any] = {"fd": fd, "receive_own_messages": receive_own_messages}
         if self.interface == "virtual":
-            kwargs["preserve_timestamps"] = True  # simulated time stamps: deterministic logs
+            kwargs["preserve_timestamps"] = not wall_clock  # simulated: deterministic logs
             # python-can filters a virtual bus in software, inside recv(): a frame that does
             # not match makes recv(timeout=0) return None although more frames wait, which
             # would end a lock-step drain early. Filters only save wake-ups where a kernel
@@ -462,6 +466,85 @@ class FrameDropper:
         return lost
 
 
+class RunLogger:
+    """What the demo's figures and Table 2 read, collected from the participants' hooks: the
+    plant's pose at every SYNC (``on_truth``, emulator side) and, per trajectory step, each
+    leg's force, coupling, adaptive gains and estimates (``on_command``, controller side)."""
+
+    def __init__(self, setup: RunSetup) -> None:
+        self.setup = setup
+        n = setup.cycles
+        self.truth: list[np.ndarray] = []  # pose at every SYNC (handshake and stop included)
+        self.force = np.zeros((n, 6))
+        self.coupling = np.ones((n, 6))
+        self.gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
+        self.estimates = np.full((n, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S)
+
+    def on_truth(self, cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
+        truth = self.truth
+        while len(truth) <= cycle:
+            truth.append(p)
+
+    def on_command(self, cycle: int, leg: int, f: float, unit: LegUnit) -> None:
+        if cycle < len(self.force):
+            self.force[cycle, leg - 1] = f
+            state = unit.state()
+            self.coupling[cycle, leg - 1] = state.get("c", 1.0)
+            for key in GAIN_KEYS:
+                if key in state:
+                    self.gains[key][cycle, leg - 1] = state[key]
+            if ESTIMATE_KEYS[0] in state:
+                self.estimates[cycle, leg - 1] = [state[key] for key in ESTIMATE_KEYS]
+
+    def build(
+        self, active: int | None, plant_params: PlatformParams
+    ) -> tuple[RunLog, dict[str, float] | None]:
+        """The run's log from the activation cycle on, and (A-S) the replicas' spread."""
+        setup = self.setup
+        table, workspace = setup.table, setup.workspace
+        n = setup.cycles
+        truth = self.truth
+        steps = 0 if active is None else max(0, min(n, len(truth) - active))
+        first = 0 if active is None else active
+        pose = np.array(truth[first : first + steps]).reshape(-1, 6)
+        n_log = steps
+        table_times = table.times_s[:n_log]
+        kinematics = Kinematics(plant_params.base_joints_m, plant_params.top_joints_m)
+        q = np.array([kinematics.inverse(p) for p in pose]).reshape(-1, 6)
+        pose_desired = np.array([workspace.sample(float(t))[0] for t in table_times]).reshape(-1, 6)
+        log = RunLog(
+            table_times.copy(),
+            pose,
+            pose_desired,
+            q,
+            np.array(table.q_m)[:n_log],
+            self.force[:n_log],
+            self.coupling[:n_log],
+            gains={k: v[:n_log] for k, v in self.gains.items() if np.any(v)},
+        )
+        estimates = self.estimates[:n_log]
+        replica_spread = None
+        if not np.all(np.isnan(estimates)):
+            # leg 1's replica (a cycle without its command holds the previous estimate)
+            est = estimates[:, 0].copy()
+            for k in range(1, n_log):
+                if np.isnan(est[k, 0]):
+                    est[k] = est[k - 1]
+            log.estimates = est
+            log.estimate_labels = list(PARAMETER_LABELS)
+            log.estimate_truth = true_parameters(plant_params)
+            # how far the six replicas' estimates drift apart (0 on a lossless bus)
+            rel = np.abs(estimates - estimates[:, :1]) / np.abs(est[:, None])
+            per_cycle = np.nan_to_num(rel, nan=0.0).max(axis=(1, 2))
+            late = per_cycle[table_times >= workspace.start_s + 1.0 - 1e-12]
+            replica_spread = {
+                "max": float(per_cycle.max()),
+                "max_after_1s": float(late.max()) if late.size else 0.0,
+                "end": float(per_cycle[-1]),
+            }
+        return log, replica_spread
+
+
 def run_lockstep(
     cfg: LoopConfig,
     *,
@@ -474,39 +557,19 @@ def run_lockstep(
     the bus right after SYNC ``cycle``, from a bus of its own.
     """
     setup = prepare(cfg)
-    profile, protocol, params, workspace, table = (
-        setup.profile,
-        setup.protocol,
-        setup.params,
-        setup.workspace,
-        setup.table,
-    )
+    profile, protocol, params = setup.profile, setup.protocol, setup.params
     n = setup.cycles
     driven = make_driven_plant(setup, cfg)
     plant = driven.plant
 
-    truth: list[np.ndarray] = []  # pose at every SYNC (enable handshake and stop included)
-    force = np.zeros((n, 6))
-    coupling = np.ones((n, 6))
-    gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
-    estimates = np.full((n, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S replicas)
+    logger = RunLogger(setup)
 
     def on_truth(cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
-        while len(truth) <= cycle:
-            truth.append(p)
+        logger.on_truth(cycle, t_s, p, f_applied)
         if recorder is not None:
             record_truth(recorder, t_s, p)
 
-    def on_command(cycle: int, leg: int, f: float, unit: LegUnit) -> None:
-        if cycle < n:
-            force[cycle, leg - 1] = f
-            state = unit.state()
-            coupling[cycle, leg - 1] = state.get("c", 1.0)
-            for key in GAIN_KEYS:
-                if key in state:
-                    gains[key][cycle, leg - 1] = state[key]
-            if ESTIMATE_KEYS[0] in state:
-                estimates[cycle, leg - 1] = [state[key] for key in ESTIMATE_KEYS]
+    on_command = logger.on_command
 
     recorder = None
     if cfg.record_path is not None:
@@ -612,43 +675,8 @@ def run_lockstep(
         settle(lambda: True, quiet_s=0.05)  # the tap's last frames
         sync_cycles = k
         active = controller.lifecycle.active_cycle
-        steps = 0 if active is None else max(0, min(n, len(truth) - active))
-        first = 0 if active is None else active
-        pose = np.array(truth[first : first + steps]).reshape(-1, 6)
-        n_log = steps
-        table_times = table.times_s[:n_log]
-        q = np.array([plant.kinematics.inverse(p) for p in pose]).reshape(-1, 6)
-        pose_desired = np.array([workspace.sample(float(t))[0] for t in table_times]).reshape(-1, 6)
-        log = RunLog(
-            table_times.copy(),
-            pose,
-            pose_desired,
-            q,
-            np.array(table.q_m)[:n_log],
-            force[:n_log],
-            coupling[:n_log],
-            gains={k: v[:n_log] for k, v in gains.items() if np.any(v)},
-        )
-        estimates = estimates[:n_log]
-        replica_spread = None
-        if not np.all(np.isnan(estimates)):
-            # leg 1's replica (a cycle without its command holds the previous estimate)
-            est = estimates[:, 0].copy()
-            for k in range(1, n_log):
-                if np.isnan(est[k, 0]):
-                    est[k] = est[k - 1]
-            log.estimates = est
-            log.estimate_labels = list(PARAMETER_LABELS)
-            log.estimate_truth = true_parameters(plant.params)
-            # how far the six replicas' estimates drift apart (0 on a lossless bus)
-            rel = np.abs(estimates - estimates[:, :1]) / np.abs(est[:, None])
-            per_cycle = np.nan_to_num(rel, nan=0.0).max(axis=(1, 2))
-            late = per_cycle[table_times >= workspace.start_s + 1.0 - 1e-12]
-            replica_spread = {
-                "max": float(per_cycle.max()),
-                "max_after_1s": float(late.max()) if late.size else 0.0,
-                "end": float(per_cycle[-1]),
-            }
+        log, replica_spread = logger.build(active, plant.params)
+        n_log = len(log.t_s)
         stats: dict[str, Any] = {
             "cycles": n_log,
             "sync_cycles": sync_cycles,

@@ -130,3 +130,34 @@ def write_estimates_figure(run: RunLog, name: str, path: Path) -> Path:
         ax.grid(True, alpha=0.3)
     np.atleast_1d(axes)[0].legend(fontsize=8)
     return _save(plt, fig, path)
+
+
+def write_latency_histogram(
+    histograms: Mapping[str, object], path: Path, *, title: str = "Cycle latency"
+) -> Path:
+    """One panel per :class:`hil.rt_stats.Histogram` (counts per bin, log scale), with its
+    p50, p99 and max marked."""
+    plt = _pyplot()
+    names = list(histograms)
+    fig, axes = plt.subplots(len(names), 1, figsize=(10, 2.6 * len(names)), squeeze=False)
+    fig.suptitle(title)
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        hist = histograms[name]
+        width, counts = hist.bins()  # type: ignore[attr-defined]
+        summary = hist.summary()  # type: ignore[attr-defined]
+        c = np.asarray(counts[:-1], dtype=float)
+        top = int(np.nonzero(c)[0].max()) + 2 if c.any() else 10
+        edges = np.arange(top) * width
+        ax.bar(edges, c[:top], width=width, align="edge", color="tab:blue")
+        for key, style in (("p50", "--"), ("p99", "-."), ("max", ":")):
+            value = summary.get(key)
+            if value is not None and np.isfinite(value):
+                ax.axvline(value, color="k", linestyle=style, label=f"{key} {value:.0f} us")
+        if counts[-1]:
+            ax.text(0.99, 0.9, f"{counts[-1]} beyond the range", transform=ax.transAxes, ha="right")
+        ax.set_yscale("log")
+        ax.set_title(f"{name} (n = {summary.get('n', 0)})")
+        ax.set_xlabel("us")
+        ax.legend(fontsize=8)
+        ax.grid(True, alpha=0.3)
+    return _save(plt, fig, path)

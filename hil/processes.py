@@ -19,18 +19,17 @@ error instead of hanging.
 
 from __future__ import annotations
 
-import itertools
 import json
-import math
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import can
 
-from hil.controller_node import ControllerNode
+from hil.controller_node import ControllerNode, CycleHook
 from hil.errors import HilError
 from hil.lockstep import (
     LoopConfig,
@@ -42,8 +41,22 @@ from hil.lockstep import (
     prepare,
     run_metadata,
 )
-from hil.record import FrameRecorder, McapRecorder, record_truth
+from hil.realtime import (
+    GcControl,
+    RealtimeOptions,
+    prepare_process,
+    realtime_master,
+    serve_realtime,
+    warm_up,
+)
+from hil.record import DeferredFrameRecorder, FrameRecorder, McapRecorder, record_truth
+from hil.rt_stats import LatencyProbe, Taps
 from hil.transmit import GuardedBus
+from plant_emulator.node import TruthHook
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 class LockstepTimeoutError(HilError, TimeoutError):
@@ -82,47 +95,87 @@ def open_recorder(cfg: LoopConfig, setup: RunSetup, role: str, **extra: str) -> 
 
 def _close(recorder: McapRecorder | None, tap: FrameRecorder | None, stats: ProcessStats) -> None:
     if recorder is not None:
+        if isinstance(tap, DeferredFrameRecorder):
+            tap.flush()  # what the loop had not written yet (an error, a signal)
         recorder.close()
         if tap is not None:
             stats.extra["recording"] = {"path": str(recorder.path), **tap.stats()}
 
 
 def serve_emulator(
-    cfg: LoopConfig, *, timeout_s: float = 10.0, realtime: bool = False
+    cfg: LoopConfig,
+    *,
+    timeout_s: float = 10.0,
+    realtime: bool = False,
+    options: RealtimeOptions | None = None,
+    on_truth: TruthHook | None = None,
+    say: Callable[[str], None] = _say,
 ) -> ProcessStats:
     """The six drives: answer every SYNC until the master's NMT stop.
 
     ``realtime``: the drives keep their own clock as real drives do: once the first SYNC came,
     every period without one advances the plant itself (``EmulatorNode.idle_period``), so a
     master that dies or stalls trips the drives' SYNC watchdog (fault, brake, EMCY) on time.
-    Without it the plant advances only per SYNC (lock-step across processes).
+    Without it the plant advances only per SYNC (lock-step across processes). ``options``
+    (realtime): the process levers of :mod:`hil.realtime` (default: warm-up, GC control,
+    mlockall where permitted). ``on_truth``: called with the plant's pose at every SYNC (the
+    realtime demo's log).
 
     With ``cfg.record_path`` every frame the emulator receives and sends is recorded, with the
-    plant's ground-truth pose (``/emulator/truth``) and the run metadata."""
+    plant's ground-truth pose (``/emulator/truth``) and the run metadata; in a realtime run the
+    frames are written in the slack between SYNCs (:class:`DeferredFrameRecorder`)."""
     setup = prepare(cfg)
     driven = make_driven_plant(setup, cfg)
-    warm_up = make_driven_plant(setup, cfg)  # load the compiled kernel before the first SYNC
-    warm_up.advance(setup.period_s)
     stats = ProcessStats("emulator")
-    recorder = open_recorder(cfg, setup, "emulate (lock-step, SYNC-driven)")
+    gcc: GcControl | None = None
+    opts = options if options is not None else RealtimeOptions()
+    if realtime:
+        stats.extra["process"] = prepare_process(opts, say)
+        if opts.warm_up:
+            stats.extra["warm_up_s"] = round(warm_up(cfg), 3)
+        gcc = GcControl(opts.gc_control)
+    else:
+        spare = make_driven_plant(setup, cfg)  # load the compiled kernel before the first SYNC
+        spare.advance(setup.period_s)
+    mode = "realtime, drives' own clock" if realtime else "lock-step, SYNC-driven"
+    recorder = open_recorder(cfg, setup, f"emulate ({mode})")
     tap: FrameRecorder | None = None
     try:
-        on_truth = None
+        user_truth = on_truth
         if recorder is not None:
             rec = recorder
 
-            def on_truth(cycle: int, t_s: float, pose: Any, _force: Any) -> None:
+            def on_truth(cycle: int, t_s: float, pose: Any, force: Any) -> None:
                 record_truth(rec, t_s, pose)
+                if user_truth is not None:
+                    user_truth(cycle, t_s, pose, force)
 
         plan = make_fault_plan(setup, cfg)
         node = make_emulator(setup, driven, on_truth=on_truth, faults=plan)
-        with cfg.bus.open(fd=setup.profile.fd, can_filters=node.can_filters()) as raw:
+        node.defer_advance = realtime and opts.integrate_in_slack  # see hil.realtime
+        with cfg.bus.open(
+            fd=setup.profile.fd, can_filters=node.can_filters(), wall_clock=realtime
+        ) as raw:
+            deferred: DeferredFrameRecorder | None = None
             if recorder is not None:
-                tap = FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
+                if realtime and opts.defer_recording:
+                    tap = deferred = DeferredFrameRecorder(
+                        recorder, setup.protocol, cfg.bus.interface
+                    )
+                else:
+                    tap = FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
             bus = GuardedBus(raw if plan is None else plan.wrap(raw), "retry", tap=tap)
             node.bus = bus  # type: ignore[assignment]
             if realtime:
-                _serve_realtime(node, bus, setup.period_s, timeout_s, stats)
+                assert gcc is not None
+                gcc.start()
+                try:
+                    stats.extra["realtime"] = serve_realtime(
+                        node, bus, setup.period_s, timeout_s, recorder=deferred
+                    )
+                finally:
+                    gcc.stop()
+                stats.extra["realtime"]["gc"] = gcc.summary()
             while not node.stopped:
                 node.handle(_recv(bus, timeout_s, "emulator waiting for SYNC or commands"))
                 stats.frames_handled += 1
@@ -140,32 +193,6 @@ def serve_emulator(
         "transmit": bus.stats(),
     }
     return stats
-
-
-def _serve_realtime(
-    node: Any, bus: GuardedBus, period_s: float, timeout_s: float, stats: ProcessStats
-) -> None:
-    """The drives' own clock: a period after the last SYNC (or idle period) without a new
-    SYNC, run one idle period. Ends at the NMT stop or after ``timeout_s`` without a frame."""
-    due: float | None = None  # when the next SYNC is late (set by the first one)
-    last_frame = time.monotonic()
-    while not node.stopped:
-        now = time.monotonic()
-        if now - last_frame > timeout_s:
-            raise LockstepTimeoutError(f"emulator (realtime): no frame for {timeout_s:g} s")
-        wait = period_s if due is None else max(0.0, due - now)
-        msg = bus.recv(timeout=wait)
-        if msg is not None:
-            last_frame = time.monotonic()
-            cycle = node.cycle
-            node.handle(msg)
-            stats.frames_handled += 1
-            if node.cycle != cycle:  # a SYNC: the next one is due a period (+ margin) later
-                due = time.monotonic() + 1.5 * period_s
-        elif due is not None and time.monotonic() >= due:
-            node.idle_period()
-            stats.extra["idle_periods"] = stats.extra.get("idle_periods", 0) + 1
-            due += period_s
 
 
 NMT_REPEAT_S = 0.1
@@ -195,22 +222,53 @@ def run_controller(
     sync_master: bool = True,
     timeout_s: float = 10.0,
     realtime: bool = False,
+    options: RealtimeOptions | None = None,
+    on_command: CycleHook | None = None,
+    metadata: Mapping[str, str] | None = None,
+    before_close: Callable[[McapRecorder], None] | None = None,
+    say: Callable[[str], None] = _say,
 ) -> ProcessStats:
     """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC.
 
+    ``options`` (realtime): the process levers of :mod:`hil.realtime` (default: warm-up
+    before the enable handshake, GC control, mlockall where permitted). ``on_command``: the
+    node's per-command hook (the realtime demo's log). ``metadata``: extra ``run`` metadata.
+    ``before_close``: writes more to the recording before it is closed (the demo's truth).
+
     With ``cfg.record_path`` every frame the process receives (its own come back too:
-    ``receive_own_messages``) and every frame it sends is recorded, with the run metadata."""
+    ``receive_own_messages``) and every frame it sends is recorded, with the run metadata; in
+    a realtime run the frames are written in each cycle's slack (:class:`DeferredFrameRecorder`:
+    none is dropped)."""
     setup = prepare(cfg)
-    node = make_controller(setup, cfg, legs=legs, sync_master=sync_master)
+    node = make_controller(setup, cfg, legs=legs, sync_master=sync_master, on_command=on_command)
     stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
+    opts = options if options is not None else RealtimeOptions()
+    if realtime:
+        stats.extra["process"] = prepare_process(opts, say)
+        if opts.warm_up:
+            stats.extra["warm_up_s"] = round(warm_up(cfg), 3)
     mode = "realtime" if realtime else "lock-step"
     recorder = open_recorder(
-        cfg, setup, f"run ({mode}{', SYNC master' if sync_master else ''})", legs=repr(list(legs))
+        cfg,
+        setup,
+        f"run ({mode}{', SYNC master' if sync_master else ''})",
+        legs=repr(list(legs)),
+        **dict(metadata or {}),
     )
-    tap = None if recorder is None else FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
+    tap: FrameRecorder | None = None
+    if recorder is not None:
+        # the realtime master writes in each cycle's slack; a follower has no schedule to
+        # find slack in, so it writes as frames come
+        deferred = realtime and sync_master and opts.defer_recording
+        kind = DeferredFrameRecorder if deferred else FrameRecorder
+        tap = kind(recorder, setup.protocol, cfg.bus.interface)
     try:
-        _run_controller_loop(cfg, setup, node, stats, tap, legs, sync_master, timeout_s, realtime)
+        _run_controller_loop(
+            cfg, setup, node, stats, tap, legs, sync_master, timeout_s, realtime, opts
+        )
     finally:
+        if recorder is not None and before_close is not None:
+            before_close(recorder)
         _close(recorder, tap, stats)
     return stats
 
@@ -225,16 +283,32 @@ def _run_controller_loop(
     sync_master: bool,
     timeout_s: float,
     realtime: bool,
+    opts: RealtimeOptions,
 ) -> None:
     with cfg.bus.open(
-        fd=setup.profile.fd, can_filters=node.can_filters(), receive_own_messages=True
+        fd=setup.profile.fd,
+        can_filters=node.can_filters(),
+        receive_own_messages=True,
+        wall_clock=realtime,
     ) as raw:
-        bus = GuardedBus(raw, "drop" if realtime else "retry", tap=tap)
+        probe = LatencyProbe(setup.protocol, fd=setup.profile.fd) if realtime else None
+        bus = GuardedBus(raw, "drop" if realtime else "retry", tap=Taps(probe, tap))
         node.bus = bus  # type: ignore[assignment]
         killed = cfg.kill_controller_at_cycle  # tests: the process dies there (no NMT stop)
         if sync_master and realtime:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
-            stats.extra["realtime"] = _realtime_master(node, bus, setup.period_s, killed)  # type: ignore[arg-type]
+            deferred = tap if isinstance(tap, DeferredFrameRecorder) else None
+            if deferred is not None:
+                deferred.flush()  # the start-up frames, before the first SYNC
+            stats.extra["realtime"] = realtime_master(
+                node,
+                bus,
+                setup.period_s,
+                killed_at=killed,
+                probe=probe,
+                recorder=deferred,
+                gc_control=GcControl(opts.gc_control),
+            )
             if killed is None:
                 node.stop_network()
         elif sync_master:
@@ -274,102 +348,6 @@ def _run_controller_loop(
             "transmit": bus.stats(),
         }
     )
-
-
-def _percentiles_us(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    ordered = sorted(values)
-
-    def pick(q: float) -> float:
-        return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))] * 1e6
-
-    return {"p50": pick(0.5), "p99": pick(0.99), "max": ordered[-1] * 1e6}
-
-
-def _realtime_master(
-    node: ControllerNode, bus: can.BusABC, period_s: float, killed_at: int | None = None
-) -> dict[str, Any]:
-    """Fixed-rate loop with absolute deadlines; returns the per-cycle statistics."""
-    lateness: list[float] = []  # SYNC send time minus its deadline
-    sync_at: list[tuple[int, float]] = []  # (cycle, SYNC send time)
-    compute: list[float] = []  # time spent handling frames in a cycle
-    overruns = 0
-    skipped = 0
-    incomplete = 0
-    t0 = time.monotonic() + period_s
-    k = 0
-    n = node.max_cycles if killed_at is None else min(node.max_cycles, killed_at)
-    while k < n and not node.finished:
-        deadline = t0 + k * period_s
-        now = time.monotonic()
-        if now < deadline - 0.002:
-            time.sleep(deadline - now - 0.001)
-        while (now := time.monotonic()) < deadline:
-            pass  # spin the last millisecond: sleep's wake-up jitter is larger than that
-        late_by = now - deadline
-        if late_by >= period_s:  # overrun: skip the periods already gone, never burst
-            missed = min(int(late_by // period_s), n - 1 - k)  # the last SYNC is always sent
-            overruns += 1
-            skipped += missed
-            node.note_overrun(k, missed)
-            k += missed
-            deadline = t0 + k * period_s
-            late_by = now - deadline
-        lateness.append(late_by)
-        sync_at.append((k, now))
-        node.send_sync(k)
-        busy = 0.0
-        next_deadline = deadline + period_s
-        while not node.cycle_complete(k):
-            left = next_deadline - time.monotonic()
-            if left <= 0:
-                break
-            msg = bus.recv(timeout=left)
-            if msg is None:
-                break
-            t = time.perf_counter()
-            node.handle(msg)
-            busy += time.perf_counter() - t
-        if not node.cycle_complete(k):
-            incomplete += 1
-            node.on_deadline()  # close the cycle with what arrived (as lock-step does)
-        compute.append(busy)
-        k += 1
-    # drift: the slope of SYNC time over cycle number, against the period (least squares)
-    slope = period_s
-    if len(sync_at) >= 2:
-        ks = [c for c, _ in sync_at]
-        ts = [t for _, t in sync_at]
-        k_mean = sum(ks) / len(ks)
-        t_mean = sum(ts) / len(ts)
-        den = sum((c - k_mean) ** 2 for c in ks)
-        slope = sum((c - k_mean) * (t - t_mean) for c, t in sync_at) / den if den else period_s
-    intervals = [
-        (t1 - t0_) / (k1 - k0) - period_s for (k0, t0_), (k1, t1) in itertools.pairwise(sync_at)
-    ]
-    per_leg = {
-        leg: {
-            "feedback_missing": p.stats.feedback_missing,
-            "cycles_missed": p.stats.cycles_missed,
-            "neighbour_stale": p.stats.neighbour_stale,
-        }
-        for leg, p in node.ports.items()
-    }
-    return {
-        "period_us": period_s * 1e6,
-        "cycles_run": len(lateness),
-        "sync_lateness_us": _percentiles_us(lateness),
-        "compute_us": _percentiles_us(compute),
-        "overruns": overruns,
-        "cycles_skipped": skipped,
-        "deadline_misses": incomplete,
-        "period_error_ppm": (slope / period_s - 1.0) * 1e6,
-        "interval_jitter_us": _percentiles_us([abs(x) for x in intervals]),
-        "last_sync_late_us": lateness[-1] * 1e6 if lateness else math.nan,
-        "legs": per_leg,
-        "policy": "skip (an overrun skips the periods already past; no catch-up burst)",
-    }
 
 
 def write_stats(path: str | Path, stats: Sequence[ProcessStats]) -> None:

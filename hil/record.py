@@ -13,9 +13,11 @@ small (``chunk_size``), so a crash loses at most the last chunk; :meth:`close` i
 
 from __future__ import annotations
 
+import copy
 import json
 import time
-from collections.abc import Mapping
+from collections import deque
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -206,12 +208,14 @@ class FrameRecorder:
         self._units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
 
     def __call__(self, msg: can.Message, direction: str) -> None:
+        self.write(msg, direction, time.time() if direction == "tx" else msg.timestamp)
+
+    def write(self, msg: can.Message, direction: str, stamp: float) -> None:
+        """Record one frame with its time stamp (the bus's, or when it was sent)."""
         if direction == "tx":
             self.sent += 1
-            stamp = time.time()
         else:
             self.received += 1
-            stamp = msg.timestamp
         self.recorder.record_frame(self.bus_name, msg, timestamp=stamp, direction=direction)
         result = self.decoder.decode(msg)
         if isinstance(result, Decoded):
@@ -229,3 +233,66 @@ class FrameRecorder:
             "frames_recorded": self.recorder.frames_recorded.get(self.bus_name, 0),
             "messages_recorded": self.recorder.messages_recorded,
         }
+
+
+class DeferredFrameRecorder(FrameRecorder):
+    """A :class:`FrameRecorder` for a fixed-rate loop: the tap only queues the frame (with its
+    time stamp, taken as :class:`FrameRecorder` takes it); the loop writes the queue with
+    :meth:`drain` in the slack of a cycle, and :meth:`flush` writes the rest at the end. Writing
+    a frame costs about 25 us (JSON of the raw frame and of its decoded signals, MCAP), so
+    writing inline would spend a third of a 1 ms period on the log at the FD profile's 13+
+    frames per cycle. Nothing is dropped: a queue longer than ``max_backlog`` frames is written
+    at once (counted in ``forced``), whatever the cycle's slack."""
+
+    def __init__(
+        self,
+        recorder: McapRecorder,
+        protocol: Protocol,
+        bus_name: str,
+        *,
+        max_backlog: int = 20_000,
+    ) -> None:
+        super().__init__(recorder, protocol, bus_name)
+        self._queue: deque[tuple[can.Message, str, float]] = deque()
+        self.max_backlog = max_backlog
+        self.forced = 0
+        self.peak_backlog = 0
+
+    def __call__(self, msg: can.Message, direction: str) -> None:
+        queue = self._queue
+        if direction == "tx":  # the sender may reuse its message object: keep this payload
+            sent = copy.copy(msg)
+            sent.data = bytearray(msg.data)
+            queue.append((sent, direction, time.time()))
+        else:  # a received frame is the bus's own copy
+            queue.append((msg, direction, msg.timestamp))
+        if len(queue) > self.max_backlog:
+            self.forced += 1
+            self.flush()
+
+    @property
+    def backlog(self) -> int:
+        return len(self._queue)
+
+    def drain(self, until: float, clock: Callable[[], float] = time.monotonic) -> int:
+        """Write queued frames while ``clock() < until``; returns how many were written."""
+        queue = self._queue
+        n = len(queue)
+        if n > self.peak_backlog:
+            self.peak_backlog = n
+        done = 0
+        while queue and clock() < until:
+            for _ in range(4):  # a few frames per clock read
+                if not queue:
+                    break
+                self.write(*queue.popleft())
+                done += 1
+        return done
+
+    def flush(self) -> None:
+        queue = self._queue
+        while queue:
+            self.write(*queue.popleft())
+
+    def stats(self) -> dict[str, int]:
+        return {**super().stats(), "peak_backlog": self.peak_backlog, "forced_writes": self.forced}

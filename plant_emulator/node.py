@@ -123,8 +123,14 @@ class EmulatorNode:
         feedback_filter: FeedbackFilter | None = None,
         on_cycle: CycleHook | None = None,
         auto_enable: bool = False,
+        defer_advance: bool = False,
     ) -> None:
         self.driven = driven
+        # realtime loop: the plant's integration over a period runs after the SYNC's feedback
+        # is out, when the loop calls advance_pending() (or at the next period at the latest),
+        # so that it does not hold the GIL while the controller of the same process computes
+        self.defer_advance = defer_advance
+        self.advance_due = False
         self.bus = bus
         self.protocol = protocol
         self.decoder = protocol.decoder()
@@ -245,6 +251,7 @@ class EmulatorNode:
                 d.event(Event.BOOT_COMPLETE)
             self._heartbeats(NMT_OPERATIONAL, self.sim_time_s)
         elif command == NMT_STOP and not self.stopped:
+            self.advance_pending()
             self.stopped = True
             lengths = self.driven.plant.leg_lengths
             for i, d in enumerate(self._drives):
@@ -297,6 +304,7 @@ class EmulatorNode:
     # --- one period --------------------------------------------------------------------------
     def _run_period(self, cycle: int | None) -> None:
         """One control period; ``cycle`` is the SYNC's counter, ``None`` if no SYNC came."""
+        self.advance_pending()  # a deferred integration not done before this period
         period = self.period
         self._now = period
         self.sim_time_s = period * self.period_s
@@ -332,8 +340,26 @@ class EmulatorNode:
                 if self.heartbeat_due(leg, beat):  # type: ignore[arg-type]
                     self._heartbeat(leg, NMT_OPERATIONAL, self.sim_time_s)
         self._synced = self._synced or sync
-        self.driven.advance(self.period_s)
         self._next_period = period + 1
+        if self.defer_advance and sync:
+            self.advance_due = True  # the loop calls advance_pending() in the period's slack
+        else:
+            self.driven.advance(self.period_s)
+
+    def advance_pending(self) -> bool:
+        """Integrate the plant over the period of the last SYNC, if not done yet (with
+        ``defer_advance``); True if it ran. The period's forces were fixed at the SYNC (a
+        command received after it acts from the next SYNC on), so when within the period the
+        integration runs does not change the physics."""
+        if not self.advance_due:
+            return False
+        self.advance_due = False
+        self.driven.advance(self.period_s)
+        return True
+
+    def commands_in(self) -> bool:
+        """Every leg's command for the next SYNC has arrived."""
+        return len(self._pending) == len(self.legs)
 
     def _commands(self) -> None:
         pending = self._pending

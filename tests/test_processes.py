@@ -213,7 +213,9 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     assert len(errors) == 1 and isinstance(errors[0], LockstepTimeoutError)
     syncs = [m for m in frames if m.arbitration_id == sync_id]
     assert len(syncs) <= 40  # nothing after the "kill"
+    decoder = proto.decoder()
     last_sync = syncs[-1].timestamp
+    last_cycle = decoder.decode(syncs[-1]).values["cycle_counter"]  # type: ignore[union-attr]
     emcy = [(emcy_ids[m.arbitration_id], m) for m in frames if m.arbitration_id in emcy_ids]
     life = master.extra["lifecycle"]
     if any(step["to"] == "stopping" for step in life):
@@ -224,10 +226,12 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     assert sorted(leg for leg, _ in emcy) == [1, 2, 3, 4, 5, 6]
     overran = master.extra["realtime"]["overruns"] > 0
     for _, m in emcy:
-        decoded = proto.decoder().decode(m)
+        decoded = decoder.decode(m)
         assert decoded.ok and decoded.values["error_code"] == EmcyCode.COMMUNICATION  # type: ignore[union-attr]
-        # at most sync_timeout_periods + 1.5 periods of slack after the last SYNC, by the
-        # emulator's own clock; earlier only if a loaded machine made the master skip SYNCs
-        # (overruns), which trips the same watchdog before the "kill"
-        assert m.timestamp - last_sync <= 4 / rate
+        # within sync_timeout_periods (2) + 1 periods of the last SYNC, counted on the drives'
+        # own clock (the EMCY's cycle field: the period the drive was in, mod 256) -- periods,
+        # not wall time, so a loaded machine cannot make this fail; earlier only if a loaded
+        # machine made the master skip SYNCs (overruns), which trips the same watchdog
+        periods = (int(decoded.values["cycle_counter"]) - int(last_cycle)) % 256  # type: ignore[union-attr]
+        assert periods <= 3 or overran, (periods, last_cycle)
         assert m.timestamp > last_sync or overran

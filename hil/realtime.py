@@ -1,0 +1,454 @@
+"""Wall-clock loops: the SYNC master's fixed-rate loop, the drives' own clock, and the process
+hygiene a fixed-rate loop in CPython needs (shared/reference/realtime-python.md).
+
+**The master** runs on ``time.monotonic()`` with absolute deadlines ``t0 + k T`` (no drift) and
+sends the SYNC at the start of each period. It *waits by sleeping* (``clock_nanosleep`` since
+Python 3.11, timer slack 1 us): a spin would keep the GIL from the emulator thread of the same
+process, which then answers late. A cycle that overruns its period is counted and the loop
+*skips* to the current period (never bursts to catch up); a unit whose feedback or neighbour
+frames did not arrive in time sends nothing for that cycle (the drive holds its last command),
+counted per leg, and the cycle is closed with the node's deadline hook.
+
+**Slack work.** Once the cycle's commands are out, the time left until the next deadline is
+slack: the loop writes the deferred MCAP queue there (:class:`hil.record.DeferredFrameRecorder`)
+and runs the young generations of the garbage collector, never closer than
+``SLACK_MARGIN_S`` to the next SYNC.
+
+**Hygiene** (:func:`prepare_process`, each lever optional and measured by
+``make bench-realtime``):
+
+* garbage collection: ``gc.freeze()`` after set-up and warm-up, the automatic collector off
+  during the loop, ``gc.collect(0)`` / ``gc.collect(1)`` in slack every ``GC_EVERY`` cycles,
+  a full collection after the run;
+* warm-up before the enable handshake: a short lock-step run of the same configuration on a
+  private virtual bus (first calls of every code path, the adaptive interpreter's
+  specialisation, the compiled plant kernels of the free and the braked legs), so the first
+  cycles of the real run are as fast as the rest;
+* ``--rt-priority N``: SCHED_FIFO (threads created afterwards inherit it), ``--cpu LIST``:
+  affinity, ``mlockall(MCL_CURRENT | MCL_FUTURE)``; where the OS refuses one, one line says so
+  and the run goes on without it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from hil.controller_node import ControllerNode
+from hil.errors import ConfigError
+from hil.record import DeferredFrameRecorder
+from hil.rt_stats import Histogram, LatencyProbe
+
+SLACK_MARGIN_S = 0.00025
+"""Slack work stops this long before the next SYNC is due."""
+GC_EVERY = 50
+"""Cycles between two young-generation collections in slack (one in ten of them: gen 1)."""
+TIMER_SLACK_NS = 1000
+"""The loop threads' timer slack (Linux default: 50 us), so a sleep ends when asked."""
+
+_PR_SET_TIMERSLACK = 29
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+
+
+@dataclass(frozen=True)
+class RealtimeOptions:
+    """Process-level levers of a realtime run (``--rt-priority``, ``--cpu``, ...)."""
+
+    rt_priority: int | None = None  # SCHED_FIFO priority 1..99; None: the default scheduler
+    cpus: tuple[int, ...] | None = None  # affinity; None: every CPU
+    mlock: bool = True  # mlockall, where permitted
+    gc_control: bool = True  # freeze after set-up, collect only in slack
+    warm_up: bool = True  # a short lock-step run before the enable handshake
+    integrate_in_slack: bool = True  # emulator: the plant's integration after the commands
+    defer_recording: bool = True  # MCAP frames written in the slack, not as they pass
+
+    def __post_init__(self) -> None:
+        if self.rt_priority is not None:
+            lo = os.sched_get_priority_min(os.SCHED_FIFO)
+            hi = os.sched_get_priority_max(os.SCHED_FIFO)
+            if not lo <= self.rt_priority <= hi:
+                raise ConfigError(
+                    f"--rt-priority: value {self.rt_priority} outside {lo} .. {hi} (SCHED_FIFO)"
+                )
+        if self.cpus is not None:
+            available = sorted(os.sched_getaffinity(0))
+            bad = [c for c in self.cpus if c not in available]
+            if not self.cpus or bad:
+                raise ConfigError(
+                    f"--cpu: value {list(self.cpus)} names CPUs this process may not use "
+                    f"(available: {available})"
+                )
+
+
+def parse_cpu_list(text: str) -> tuple[int, ...]:
+    """'1', '0,1' or '0-1' -> CPU numbers (the ``taskset -c`` syntax)."""
+    cpus: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, sep, hi = part.strip().partition("-")
+            cpus.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    except ValueError:
+        raise ConfigError(f"--cpu: value {text!r} is not a CPU list like 1 or 0-1") from None
+    if not cpus or any(c < 0 for c in cpus):
+        raise ConfigError(f"--cpu: value {text!r} is not a CPU list like 1 or 0-1")
+    return tuple(sorted(set(cpus)))
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def set_timer_slack(ns: int = TIMER_SLACK_NS) -> bool:
+    """This thread's timer slack (Linux prctl); False where it is not available."""
+    libc = _libc()
+    if libc is None or not sys.platform.startswith("linux"):
+        return False
+    return bool(libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0)
+
+
+def prepare_process(opts: RealtimeOptions, say: Callable[[str], None]) -> dict[str, Any]:
+    """Apply the process-level levers; each refusal is one line through ``say``. Returns what
+    was applied (for the run's statistics). Call it before starting other threads: they
+    inherit the scheduling policy and the affinity."""
+    applied: dict[str, Any] = {"rt_priority": None, "cpus": None, "mlockall": False}
+    if opts.cpus is not None:
+        try:
+            os.sched_setaffinity(0, opts.cpus)
+            applied["cpus"] = list(opts.cpus)
+        except OSError as exc:
+            say(f"--cpu {list(opts.cpus)}: refused by the OS ({exc.strerror}); running unpinned")
+    if opts.rt_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(opts.rt_priority))
+            applied["rt_priority"] = opts.rt_priority
+        except OSError as exc:
+            say(
+                f"--rt-priority {opts.rt_priority}: SCHED_FIFO refused by the OS "
+                f"({exc.strerror}; needs root or CAP_SYS_NICE / an rtprio limit); "
+                "running with the default scheduler"
+            )
+    if opts.mlock:
+        libc = _libc()
+        if libc is not None and libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            applied["mlockall"] = True
+        else:
+            err = ctypes.get_errno() if libc is not None else 0
+            reason = os.strerror(err) if err else "no libc"
+            say(
+                f"mlockall: refused by the OS ({reason}; needs root or CAP_IPC_LOCK / a "
+                "memlock limit); pages may be swapped out"
+            )
+    applied["timer_slack_ns"] = TIMER_SLACK_NS if set_timer_slack() else None
+    return applied
+
+
+class GcControl:
+    """The collector kept out of the loop: frozen after set-up, collected in slack only."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.was_enabled = gc.isenabled()
+        self.collections = [0, 0]  # gen 0, gen 1 collections run in slack
+        self.cost = Histogram(bin_us=5.0, max_us=20_000.0)
+        self._due = GC_EVERY
+        self.frozen = 0
+
+    def start(self) -> None:
+        if not self.enabled:
+            return
+        gc.collect()
+        gc.freeze()
+        self.frozen = gc.get_freeze_count()
+        gc.disable()
+
+    def in_slack(self, cycle: int, until: float) -> None:
+        """Collect a young generation if it is due and there is time until ``until``."""
+        if not self.enabled or cycle < self._due or time.monotonic() >= until:
+            return
+        gen = 1 if (cycle // GC_EVERY) % 10 == 0 else 0
+        t = time.perf_counter()
+        gc.collect(gen)
+        self.cost.add((time.perf_counter() - t) * 1e6)
+        self.collections[gen] += 1
+        self._due = cycle + GC_EVERY
+
+    def stop(self) -> None:
+        """The automatic collector back on. The objects frozen at set-up stay frozen (they
+        live as long as the process), and there is no full collection here: in a process
+        that hosts another participant's thread (the realtime demo) it would hold the GIL for
+        tens of milliseconds while that participant still runs."""
+        if self.enabled and self.was_enabled:
+            gc.enable()
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "controlled": self.enabled,
+            "frozen_objects": self.frozen,
+            "gen0_collections": self.collections[0],
+            "gen1_collections": self.collections[1],
+            "collect_us": self.cost.summary(),
+        }
+
+
+def wait_until(deadline: float) -> None:
+    """Sleep (GIL released) until ``time.monotonic() >= deadline``."""
+    while (left := deadline - time.monotonic()) > 0:
+        time.sleep(left)
+
+
+def realtime_master(
+    node: ControllerNode,
+    bus: Any,
+    period_s: float,
+    *,
+    killed_at: int | None = None,
+    probe: LatencyProbe | None = None,
+    recorder: DeferredFrameRecorder | None = None,
+    gc_control: GcControl | None = None,
+) -> dict[str, Any]:
+    """Fixed-rate loop with absolute deadlines; returns the run's realtime statistics."""
+    lateness = Histogram()  # SYNC send time minus its deadline
+    interval = Histogram()  # |SYNC interval - period|
+    compute = Histogram()  # time spent handling frames in a cycle
+    cycle_span = Histogram()  # SYNC to the cycle's completion (all commands out)
+    overruns = 0
+    skipped = 0
+    incomplete = 0
+    # drift: least squares of SYNC time over cycle number, in running sums
+    s_n = 0
+    s_k = s_t = s_kk = s_kt = 0.0
+    prev: tuple[int, float] | None = None
+    first_t: float | None = None
+    last_late = math.nan
+    gcc = gc_control if gc_control is not None else GcControl(False)
+    gcc.start()
+    set_timer_slack()
+    n = node.max_cycles if killed_at is None else min(node.max_cycles, killed_at)
+    t0 = time.monotonic() + period_s
+    k = 0
+    monotonic, perf = time.monotonic, time.perf_counter
+    try:
+        while k < n and not node.finished:
+            deadline = t0 + k * period_s
+            wait_until(deadline)
+            now = monotonic()
+            late_by = now - deadline
+            if late_by >= period_s:  # overrun: skip the periods already gone, never burst
+                missed = min(int(late_by // period_s), n - 1 - k)  # the last SYNC is sent
+                overruns += 1
+                skipped += missed
+                node.note_overrun(k, missed)
+                k += missed
+                deadline = t0 + k * period_s
+                late_by = now - deadline
+            lateness.add(late_by * 1e6)
+            last_late = late_by
+            if prev is not None:
+                interval.add(abs((now - prev[1]) / (k - prev[0]) - period_s) * 1e6)
+            prev = (k, now)
+            if first_t is None:
+                first_t = now
+            rel = now - first_t
+            s_n += 1
+            s_k += k
+            s_t += rel
+            s_kk += k * k
+            s_kt += k * rel
+            if probe is not None:
+                probe.begin(time.time())
+            node.send_sync(k)
+            busy = 0.0
+            next_deadline = deadline + period_s
+            while not node.cycle_complete(k):
+                left = next_deadline - monotonic()
+                if left <= 0:
+                    break
+                msg = bus.recv(timeout=left)
+                if msg is None:
+                    break
+                t = perf()
+                node.handle(msg)
+                busy += perf() - t
+            if not node.cycle_complete(k):
+                incomplete += 1
+                t = perf()
+                node.on_deadline()  # close the cycle with what arrived (as lock-step does)
+                busy += perf() - t
+            else:
+                cycle_span.add((monotonic() - now) * 1e6)
+            compute.add(busy * 1e6)
+            slack_until = next_deadline - SLACK_MARGIN_S
+            if recorder is not None:
+                recorder.drain(slack_until)
+            gcc.in_slack(k, slack_until)
+            k += 1
+    finally:
+        gcc.stop()
+    slope = period_s
+    if s_n >= 2:
+        den = s_kk - s_k * s_k / s_n
+        if den:
+            slope = (s_kt - s_k * s_t / s_n) / den
+    cycles_run = lateness.count
+    total = cycles_run + skipped
+    per_leg = {
+        leg: {
+            "feedback_missing": p.stats.feedback_missing,
+            "cycles_missed": p.stats.cycles_missed,
+            "neighbour_stale": p.stats.neighbour_stale,
+        }
+        for leg, p in node.ports.items()
+    }
+    stats: dict[str, Any] = {
+        "period_us": period_s * 1e6,
+        "sync_source": "python (monotonic clock, sleep)",
+        "cycles_run": cycles_run,
+        "sync_lateness_us": lateness.summary(),
+        "interval_jitter_us": interval.summary(),
+        "compute_us": compute.summary(),
+        "cycle_span_us": cycle_span.summary(),
+        "overruns": overruns,
+        "cycles_skipped": skipped,
+        "deadline_misses": incomplete,
+        "deadline_miss_fraction": incomplete / total if total else 0.0,
+        "period_error_ppm": (slope / period_s - 1.0) * 1e6,
+        "last_sync_late_us": last_late * 1e6,
+        "legs": per_leg,
+        "policy": "skip (an overrun skips the periods already past; no catch-up burst)",
+        "gc": gcc.summary(),
+    }
+    if probe is not None:
+        stats["latency"] = probe.summary()
+    if recorder is not None:
+        recorder.flush()
+        stats["recording"] = recorder.stats()
+    return stats
+
+
+def serve_realtime(
+    node: Any,
+    bus: Any,
+    period_s: float,
+    timeout_s: float,
+    *,
+    recorder: DeferredFrameRecorder | None = None,
+    on_idle: Callable[[], None] | None = None,
+) -> dict[str, Any]:
+    """The drives' own clock: a period after the last SYNC (or idle period) without a new
+    SYNC, run one idle period. Ends at the NMT stop, or with
+    :class:`hil.processes.LockstepTimeoutError` after ``timeout_s`` without a frame.
+
+    Returns the emulator's realtime statistics: compute per SYNC (the node's handling of the
+    SYNC: drives, feedback, plant advance) and per frame, idle periods."""
+    from hil.processes import LockstepTimeoutError
+
+    set_timer_slack()
+    per_sync = Histogram()  # the SYNC's handling: drives, watchdogs, feedback
+    per_advance = Histogram()  # the plant's integration over the period
+    per_frame = Histogram(bin_us=1.0, max_us=5_000.0)  # a command or other frame
+    idle = 0
+    due: float | None = None  # when the next SYNC is late (set by the first one)
+    advance_by = math.inf  # integrate by then even if a leg's command is missing
+    last_frame = time.monotonic()
+    monotonic, perf = time.monotonic, time.perf_counter
+    while not node.stopped:
+        now = monotonic()
+        if now - last_frame > timeout_s:
+            raise LockstepTimeoutError(f"emulator (realtime): no frame for {timeout_s:g} s")
+        if node.advance_due and (now >= advance_by or node.commands_in()):
+            t = perf()
+            node.advance_pending()
+            per_advance.add((perf() - t) * 1e6)
+            continue
+        msg = None
+        if recorder is not None and recorder.backlog and due is not None and due - now > period_s:
+            # the first half period after a SYNC: write the log between frames
+            msg = bus.recv(timeout=0)
+            if msg is None:
+                recorder.drain(min(due - period_s, now + 0.0002))
+                continue
+        if msg is None:
+            wait = period_s if due is None else max(0.0, due - now)
+            if node.advance_due:
+                wait = min(wait, max(0.0, advance_by - now))
+            msg = bus.recv(timeout=wait)
+        if msg is not None:
+            last_frame = monotonic()
+            cycle = node.cycle
+            t = perf()
+            node.handle(msg)
+            spent = (perf() - t) * 1e6
+            if node.cycle != cycle:  # a SYNC: the next one is due a period (+ margin) later
+                per_sync.add(spent)
+                due = monotonic() + 1.5 * period_s
+                advance_by = due - 1.1 * period_s
+            else:
+                per_frame.add(spent)
+        elif due is not None and monotonic() >= due:
+            node.idle_period()
+            idle += 1
+            if on_idle is not None:
+                on_idle()
+            due += period_s
+    if recorder is not None:
+        recorder.flush()
+    return {
+        "compute_per_sync_us": per_sync.summary(),
+        "compute_per_advance_us": per_advance.summary(),
+        "compute_per_frame_us": per_frame.summary(),
+        "idle_periods": idle,
+        **({"recording": recorder.stats()} if recorder is not None else {}),
+    }
+
+
+def warm_up(cfg: Any, *, duration_s: float = 0.15) -> float:
+    """Run the configuration's loop in lock-step for ``duration_s`` on a private virtual bus,
+    without recording or faults: every code path of both participants (NMT, the enable
+    handshake, the law, the safe stop and the braked legs) runs a few hundred times before the
+    real run's first SYNC. Returns the wall time it took, s."""
+    from dataclasses import replace
+
+    from hil.lockstep import BusConfig, run_lockstep
+
+    t = time.perf_counter()
+    run_lockstep(
+        replace(
+            cfg,
+            duration_s=min(duration_s, cfg.duration_s),
+            bus=BusConfig("virtual", None),
+            record_path=None,
+            faults=None,
+            kill_controller_at_cycle=None,
+            frame_loss=0.0,
+        )
+    )
+    return time.perf_counter() - t
+
+
+def realtime_summary(rt: dict[str, Any]) -> str:
+    """One paragraph of a realtime master's statistics (what the demo and the bench print)."""
+    lat = rt.get("latency", {}).get("sync_to_last_command_us", {})
+    jit = rt["interval_jitter_us"]
+    cmp_ = rt["compute_us"]
+    return (
+        f"realtime: {rt['cycles_run']} cycles run, {rt['cycles_skipped']} skipped "
+        f"({rt['overruns']} overruns), {rt['deadline_misses']} deadline misses "
+        f"({100 * rt['deadline_miss_fraction']:.2f} %); SYNC interval jitter p50/p99/max "
+        f"{jit['p50']:.0f}/{jit['p99']:.0f}/{jit['max']:.0f} us; SYNC to last command "
+        f"{lat.get('p50', math.nan):.0f}/{lat.get('p99', math.nan):.0f}/"
+        f"{lat.get('max', math.nan):.0f} us; controller compute {cmp_['p50']:.0f}/"
+        f"{cmp_['p99']:.0f}/{cmp_['max']:.0f} us"
+    )
