@@ -251,12 +251,12 @@ def _run_demo(args: argparse.Namespace) -> int:
     from hil.demo import run_demo
 
     _check_armed(args)
-    options = _realtime_options(args) if args.realtime else None
+    options = _realtime_options(args)
     out = run_demo(
         _loop_config(args),  # type: ignore[arg-type]
         Path(args.out),
         plots=not args.no_plots,
-        realtime=options,  # type: ignore[arg-type]
+        realtime=options if args.realtime else None,  # type: ignore[arg-type]
     )
     if args.realtime and out["stats"].get("phase") != "inactive":
         trips = out["stats"].get("monitor_trips") or ["never became active"]

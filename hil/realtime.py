@@ -268,7 +268,7 @@ def realtime_master(
             s_kk += k * k
             s_kt += k * rel
             if probe is not None:
-                probe.begin(time.time())
+                probe.begin(k, time.time())
             node.send_sync(k)
             busy = 0.0
             next_deadline = deadline + period_s

@@ -133,6 +133,8 @@ class LatencyProbe:
         self._cmd_at = [math.nan] * legs
         self._sync_at = math.nan
         self._open = False
+        self._counter = -1
+        self.frames_of_other_cycles = 0
         self.sync_to_feedback = Histogram()
         self.feedback_to_command = Histogram()
         self.sync_to_last_command = Histogram()
@@ -141,26 +143,32 @@ class LatencyProbe:
 
     def __call__(self, msg: can.Message, direction: str) -> None:
         fid = msg.arbitration_id
-        if direction == "tx":
-            i = self._command.get(fid)
-            if i is not None:
-                self._cmd_at[i] = time.time()
-            return
-        if not msg.is_rx:
+        i = self._command.get(fid)
+        feedback = False
+        if i is None:
+            i = self._feedback.get(fid)
+            feedback = True
+            if i is None:
+                return
+        data = msg.data
+        if direction == "rx" and not msg.is_rx:
             return  # our own frame back (receive_own_messages): stamped when it was sent
-        i = self._feedback.get(fid)
-        if i is not None:
+        if len(data) < 2 or (data[1] & 0x0F) != self._counter:
+            self.frames_of_other_cycles += 1  # late (an older cycle's) or out of its cycle
+            return
+        if feedback:
             if math.isnan(self._fb_at[i]):
                 self._fb_at[i] = msg.timestamp
-            return
-        i = self._command.get(fid)
-        if i is not None:  # a leg hosted by another controller process
-            self._cmd_at[i] = msg.timestamp
+        else:  # sent by this process, or a leg hosted by another controller process
+            self._cmd_at[i] = time.time() if direction == "tx" else msg.timestamp
 
-    def begin(self, sync_at: float) -> None:
-        """A new cycle: its SYNC went out at ``sync_at`` (``time.time()``)."""
+    def begin(self, cycle: int, sync_at: float) -> None:
+        """Cycle ``cycle`` begins: its SYNC went out at ``sync_at`` (``time.time()``). Only
+        frames whose alive counter (bits 8..11, every cyclic frame's E2E header) is this
+        cycle's count for it."""
         self.close()
         self._sync_at = sync_at
+        self._counter = cycle % 16
         self._open = True
 
     def close(self) -> None:
@@ -191,6 +199,7 @@ class LatencyProbe:
         return {
             "cycles": self.cycles,
             "cycles_without_command": self.cycles_without_command,
+            "frames_of_other_cycles": self.frames_of_other_cycles,
             "sync_to_feedback_us": self.sync_to_feedback.to_dict(),
             "feedback_to_command_us": self.feedback_to_command.to_dict(),
             "sync_to_last_command_us": self.sync_to_last_command.to_dict(),

@@ -1,0 +1,350 @@
+"""The realtime building blocks (hil.realtime, hil.rt_stats, the deferred recorder, the
+emulator's integration in slack) and ``hil demo --realtime``.
+
+Nothing here checks that this machine holds a rate: wall-clock tests check that the
+statistics are consistent and that a trip is reported with its reason (README "Realtime")."""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+import hil.lockstep as lockstep
+from hil.errors import ConfigError
+from hil.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.protocol.codec import Protocol
+from hil.realtime import GcControl, RealtimeOptions, parse_cpu_list, prepare_process
+from hil.record import DeferredFrameRecorder, FrameRecorder, McapRecorder
+from hil.replay import read_log
+from hil.rt_stats import Histogram, LatencyProbe, latency_histograms
+
+ROOT = Path(__file__).resolve().parents[1]
+MONITOR_CHECKS = set(MONITOR_SCHEMA)
+
+
+# --- Histogram -------------------------------------------------------------------------------
+def test_histogram_quantiles_agree_with_sorting_to_one_bin() -> None:
+    rng = random.Random(7)
+    values = [rng.expovariate(1 / 300.0) for _ in range(20_000)]
+    hist = Histogram(bin_us=5.0, max_us=50_000.0)
+    for v in values:
+        hist.add(v)
+    ordered = sorted(values)
+    for q in (0.5, 0.9, 0.99):
+        exact = ordered[math.ceil(q * len(ordered)) - 1]
+        assert exact <= hist.quantile(q) <= exact + 5.0
+    s = hist.summary()
+    assert s["n"] == len(values)
+    assert s["max"] == max(values) and hist.min == min(values)
+    assert s["mean"] == pytest.approx(sum(values) / len(values))
+
+
+def test_histogram_overflow_reports_the_exact_maximum() -> None:
+    hist = Histogram(bin_us=10.0, max_us=100.0)
+    for v in (1.0, 2.0, 3.0, 5000.0):
+        hist.add(v)
+    assert hist.quantile(0.5) == 10.0
+    assert hist.quantile(1.0) == 5000.0  # in the overflow bin: the exact max
+    assert hist.bins()[1][-1] == 1
+
+
+def test_histogram_round_trips_through_json_and_merges() -> None:
+    a, b = Histogram(), Histogram()
+    for v in range(0, 2000, 7):
+        a.add(float(v))
+    for v in range(3, 900, 11):
+        b.add(float(v))
+    back = Histogram.from_dict(json.loads(json.dumps(a.to_dict())))
+    assert back.summary() == pytest.approx(a.summary())
+    assert back.bins() == a.bins()
+    a.merge(b)
+    assert a.count == back.count + b.count and a.max == 1995.0
+    with pytest.raises(ValueError, match="different bins"):
+        a.merge(Histogram(bin_us=1.0))
+    empty = Histogram().summary()
+    assert empty["n"] == 0 and math.isnan(empty["p50"])
+
+
+# --- LatencyProbe ----------------------------------------------------------------------------
+def _msg(fid: int, t: float, *, rx: bool = True, counter: int = 0) -> can.Message:
+    return can.Message(arbitration_id=fid, timestamp=t, is_rx=rx, data=bytes([0, counter]) * 4)
+
+
+def test_latency_probe_measures_from_the_bus_time_stamps() -> None:
+    proto = Protocol.load()
+    probe = LatencyProbe(proto, fd=True)
+    fb = [proto.message(f"FEEDBACK_FD_{leg}").frame_id for leg in range(1, 7)]
+    cmd = [proto.message(f"UNIT_{leg}").frame_id for leg in range(1, 7)]
+    sync = 1000.0
+    probe.begin(17, sync)  # alive counter 1
+    probe(_msg(fb[0], sync - 900e-6, counter=0), "rx")  # cycle 16's, late: not this cycle's
+    for i in range(6):
+        probe(_msg(fb[i], sync + 100e-6 + i * 10e-6, counter=1), "rx")
+    for i in range(5):  # legs 1-5 hosted here (tx); leg 6 by another process (rx)
+        probe(_msg(cmd[i], 0.0, rx=False, counter=1), "rx")  # our own echo: ignored
+    probe._cmd_at[:5] = [sync + 300e-6 + i * 10e-6 for i in range(5)]  # as if sent then
+    probe(_msg(cmd[5], sync + 450e-6, counter=1), "rx")
+    probe.begin(18, sync + 1e-3)  # the next cycle closes this one
+    probe.close()
+    s = probe.summary()
+    assert s["frames_of_other_cycles"] == 1
+    assert s["cycles"] == 2 and s["cycles_without_command"] == 1  # the second had none
+    assert s["sync_to_feedback_us"]["n"] == 6
+    assert s["sync_to_feedback_us"]["max"] == pytest.approx(150.0)
+    assert s["feedback_to_command_us"]["n"] == 6
+    assert s["feedback_to_command_us"]["max"] == pytest.approx(450.0 - 150.0)
+    assert s["sync_to_last_command_us"]["max"] == pytest.approx(450.0)
+    hists = latency_histograms(json.loads(json.dumps(s)))
+    assert [h.count for h in hists.values()] == [6, 6, 1]
+
+
+def test_latency_probe_stamps_sent_frames_when_they_go_out() -> None:
+    proto = Protocol.load()
+    probe = LatencyProbe(proto, fd=False)
+    import time
+
+    before = time.time()
+    probe.begin(3, before)
+    probe(_msg(proto.message("COMMAND_1").frame_id, 0.0, rx=False, counter=3), "tx")
+    probe.close()
+    lat = probe.summary()["sync_to_last_command_us"]
+    assert lat["n"] == 1 and 0.0 <= lat["max"] < 1e6
+
+
+# --- deferred recording ----------------------------------------------------------------------
+def _frames(proto: Protocol, n: int) -> list[tuple[can.Message, str]]:
+    out = []
+    for k in range(n):
+        fb = proto.encode_feedback(
+            1 + k % 6, position_m=3.2, velocity_m_s=0.01 * k, status=0x37, counter=k % 16, fd=True
+        )
+        fb.timestamp = 10.0 + k * 1e-4
+        out.append((fb, "rx"))
+        out.append((proto.encode_sync(k, fd=True), "tx"))
+    return out
+
+
+def _record(path: Path, tap_kind: type, frames: list[tuple[can.Message, str]]) -> Any:
+    proto = Protocol.load()
+    recorder = McapRecorder(path, metadata={"run": "x"}, dbc_text="")
+    tap = tap_kind(recorder, proto, "virtual")
+    for msg, direction in frames:
+        tap(msg, direction)
+        if direction == "tx":  # a sender that reuses its message object must not matter
+            msg.data[1] ^= 0xFF
+    if isinstance(tap, DeferredFrameRecorder):
+        assert tap.backlog == len(frames)
+        tap.drain(until=-math.inf)  # no slack: nothing written
+        assert tap.backlog == len(frames)
+        tap.flush()
+    recorder.close()
+    return tap
+
+
+def test_the_deferred_recorder_writes_what_the_inline_one_writes(tmp_path: Path) -> None:
+    proto = Protocol.load()
+    inline = _record(tmp_path / "inline.mcap", FrameRecorder, _frames(proto, 300))
+    deferred = _record(tmp_path / "deferred.mcap", DeferredFrameRecorder, _frames(proto, 300))
+    assert deferred.stats()["frames_recorded"] == inline.stats()["frames_recorded"] == 600
+    a = read_log(tmp_path / "inline.mcap")
+    b = read_log(tmp_path / "deferred.mcap")
+    key = [(f.arbitration_id, bytes(f.data)) for _, f in b.frames]
+    assert len(b.frames) == 600
+    # the payload as it was when sent, not as the sender changed it afterwards
+    assert key[1][1] == bytes(proto.encode_sync(0, fd=True).data)
+    rx_a = [(f.arbitration_id, bytes(f.data), f.timestamp) for _, f in a.frames[::2]]
+    rx_b = [(f.arbitration_id, bytes(f.data), f.timestamp) for _, f in b.frames[::2]]
+    assert rx_a == rx_b  # the received frames, with their bus time stamps
+
+
+def test_a_long_backlog_is_written_not_dropped(tmp_path: Path) -> None:
+    proto = Protocol.load()
+    recorder = McapRecorder(tmp_path / "x.mcap", metadata={"run": "x"}, dbc_text="")
+    tap = DeferredFrameRecorder(recorder, proto, "virtual", max_backlog=50)
+    for msg, direction in _frames(proto, 100):
+        tap(msg, direction)
+    assert tap.forced >= 3 and tap.backlog <= 50
+    tap.flush()
+    recorder.close()
+    assert tap.stats()["frames_recorded"] == 200
+    assert tap.stats()["forced_writes"] == tap.forced
+
+
+# --- the emulator's integration in the period's slack -----------------------------------------
+def test_integrating_in_slack_changes_no_frame(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A deferred integration (done at the next SYNC at the latest) uses the same forces as
+    the immediate one: a lock-step run gives bit-identical frames either way."""
+    cfg = LoopConfig(duration_s=0.3)
+    reference = run_lockstep(cfg).digest()
+    make = lockstep.make_emulator
+
+    def deferring(*a: Any, **kw: Any) -> Any:
+        node = make(*a, **kw)
+        node.defer_advance = True
+        return node
+
+    monkeypatch.setattr(lockstep, "make_emulator", deferring)
+    assert run_lockstep(cfg).digest() == reference
+
+
+# --- options and process levers ----------------------------------------------------------------
+def test_cpu_lists_parse_like_taskset() -> None:
+    assert parse_cpu_list("1") == (1,)
+    assert parse_cpu_list("0-1") == (0, 1)
+    assert parse_cpu_list("1,0,1") == (0, 1)
+    for bad in ("", "a", "1-", "-1", "1,,2"):
+        with pytest.raises(ConfigError, match="--cpu"):
+            parse_cpu_list(bad)
+
+
+def test_options_name_the_field_the_value_and_the_limit() -> None:
+    with pytest.raises(ConfigError, match=r"--rt-priority: value 0 outside 1 \.\. 99"):
+        RealtimeOptions(rt_priority=0)
+    with pytest.raises(ConfigError, match=r"--cpu: value \[999\] names CPUs"):
+        RealtimeOptions(cpus=(999,))
+
+
+def test_a_refused_lever_is_one_line_and_the_run_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*a: Any) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    said: list[str] = []
+    applied = prepare_process(RealtimeOptions(rt_priority=10, cpus=(0,), mlock=False), said.append)
+    assert applied["rt_priority"] is None and applied["cpus"] is None
+    assert len(said) == 2 and all("\n" not in line for line in said)
+    assert "SCHED_FIFO refused" in said[1] and "default scheduler" in said[1]
+    assert "--cpu [0]" in said[0]
+
+
+def test_gc_control_freezes_then_gives_the_collector_back() -> None:
+    assert gc.isenabled()
+    control = GcControl(True)
+    control.start()
+    try:
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        control.in_slack(10**6, until=math.inf)  # due, with slack: a young collection runs
+        assert sum(control.collections) == 1
+        control.in_slack(10**6 + 1, until=math.inf)  # not due again yet
+        assert sum(control.collections) == 1
+    finally:
+        control.stop()
+        gc.unfreeze()
+    assert gc.isenabled()
+    assert control.summary()["collect_us"]["n"] == 1
+
+
+# --- hil demo --realtime -----------------------------------------------------------------------
+def _hil(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "hil", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        check=False,
+    )
+
+
+def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_path: Path) -> None:
+    """The paper's fafs for 1.2 s at 250 Hz (stable in lock-step at that rate): whatever the
+    machine's load, it either ends normally (exit 0) or stops on a trip named on one stderr
+    line (exit 1); both write results.json, stats.json, run.mcap and latency.png, and the
+    statistics add up."""
+    out = tmp_path / "rt"
+    done = _hil("demo", "--realtime", "--out", str(out), "--rate-hz", "250", "--duration-s", "1.2")
+    assert done.returncode in (0, 1), done.stderr
+    stats = json.loads((out / "stats.json").read_text())
+    rt = stats["realtime"]
+    assert (out / "results.json").exists() and (out / "latency.png").stat().st_size > 1000
+    assert rt["cycles_run"] + rt["cycles_skipped"] == stats["sync_cycles"]
+    assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
+    assert rt["latency"]["cycles"] == rt["cycles_run"]
+    lat = rt["latency"]["sync_to_last_command_us"]
+    assert lat["n"] + rt["latency"]["cycles_without_command"] == rt["cycles_run"]
+    assert lat["p50"] <= lat["p99"] <= lat["max"] + 5.0
+    assert stats["emulator_realtime"]["compute_per_sync_us"]["n"] >= 1
+    log = read_log(out / "run.mcap")
+    assert len(log.frames) == stats["recording"]["frames_recorded"]
+    assert stats["recording"]["frames_recorded"] >= 13 * rt["cycles_run"] * 0.5
+    if done.returncode == 0:
+        assert stats["phase"] == "inactive" and "Table 2" in (out / "table2.md").read_text()
+        assert done.stderr.strip() == "" or "refused" in done.stderr
+    else:  # a loaded machine: the trip and its reason, on one line
+        line = done.stderr.strip().splitlines()[-1]
+        assert line.startswith("hil demo: the realtime run stopped on a trip: ")
+        assert line.split(": ")[2].split(":")[0] in MONITOR_CHECKS | {"never became active"}
+        assert stats["phase"] == "fault"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--rt-priority", "0"], "--rt-priority: value 0 outside 1 .. 99"),
+        (["--cpu", "999"], "--cpu: value [999] names CPUs this process may not use"),
+        (["--cpu", "x"], "--cpu: value 'x' is not a CPU list"),
+    ],
+)
+def test_bad_realtime_options_exit_2_with_one_line(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    done = _hil("demo", "--realtime", "--out", str(tmp_path / "o"), *args, timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], done.stderr
+    assert not (tmp_path / "o" / "run.mcap").exists()
+
+
+def test_realtime_levers_need_realtime(tmp_path: Path) -> None:
+    done = _hil("demo", "--out", str(tmp_path / "o"), "--rt-priority", "5", timeout=60)
+    assert done.returncode == 2 and "need --realtime" in done.stderr
+
+
+def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
+    """`hil run --realtime --record` + `hil emulate --realtime` (threads, one virtual channel):
+    every frame the master saw is in its log, whatever the load did to the cycles."""
+    import threading
+
+    from hil.processes import run_controller, serve_emulator
+
+    channel = f"rt-rec-{uuid.uuid4().hex}"
+    cfg = LoopConfig(
+        duration_s=0.3,
+        rate_hz=250,
+        bus=BusConfig("virtual", channel),
+        record_path=tmp_path / "master.mcap",
+    )
+    emu_cfg = LoopConfig(**{**vars(cfg), "record_path": tmp_path / "emu.mcap"})
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(emu_cfg, timeout_s=20, realtime=True)
+        except BaseException as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=emulate)
+    t.start()
+    stats = run_controller(cfg, realtime=True, timeout_s=20)
+    t.join(60)
+    assert not errors
+    rec = stats.extra["recording"]
+    assert rec["frames_received"] + rec["frames_sent"] == rec["frames_recorded"]
+    assert len(read_log(tmp_path / "master.mcap").frames) == rec["frames_recorded"]
+    assert rec["peak_backlog"] >= 1
+    assert len(read_log(tmp_path / "emu.mcap").frames) > 0
+    assert np.isfinite(stats.extra["realtime"]["sync_lateness_us"]["p50"])
