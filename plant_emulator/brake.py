@@ -205,9 +205,17 @@ def constraint_forces(
     lam: FloatArray = np.asarray(np.linalg.solve(a_bb, rhs), dtype=np.float64)
     if not (np.abs(lam) > caps_n).any():  # the usual case: no brake slips
         return lam, np.zeros(len(legs), dtype=bool)
-    lam = np.zeros(len(legs))
-    capped = np.zeros(len(legs), dtype=bool)
-    for _ in range(len(legs)):  # active set: fix the legs at their cap, solve the others
+    return _capped_solve(a_bb, rhs, caps_n)
+
+
+def _capped_solve(
+    a_bb: FloatArray, rhs: FloatArray, caps_n: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Active set: fix the legs beyond their cap there, solve the others, until none is."""
+    count = len(rhs)
+    lam = np.zeros(count)
+    capped = np.zeros(count, dtype=bool)
+    for _ in range(count):
         free = ~capped
         r = rhs[free] - a_bb[np.ix_(free, capped)] @ lam[capped]
         lam[free] = np.linalg.solve(a_bb[np.ix_(free, free)], r)
@@ -223,6 +231,109 @@ def constraint_forces(
 
 _FREE, _BRAKED, _RAMP = 0, 1, 2
 _MODES = (LegMode.FREE, LegMode.BRAKED, LegMode.RAMP)
+
+
+@_jit
+def _constraint_setup(  # pragma: no cover - compiled
+    mode: np.ndarray,
+    drive_n: np.ndarray,
+    pose: np.ndarray,
+    twist: np.ndarray,
+    base: np.ndarray,
+    top: np.ndarray,
+    g: np.ndarray,
+    m_p: float,
+    ib: np.ndarray,
+    m_l: float,
+    m_u: float,
+    d_l: float,
+    d_u: float,
+    c0: float,
+    lock_length: np.ndarray,
+    ramp_rate: np.ndarray,
+    decel_step: float,
+    h_s: float,
+    hold_n: float,
+    limit_n: float,
+    forces_out: np.ndarray,
+    a_full: np.ndarray,
+    leg_acc: np.ndarray,
+    lengths: np.ndarray,
+    rates: np.ndarray,
+    legs: np.ndarray,
+    a_bb: np.ndarray,
+    rhs: np.ndarray,
+    caps: np.ndarray,
+) -> int:
+    """Everything of :meth:`LegConstraints.forces` before the solve, as its numpy form
+    computes it: completes stopped ramps (``mode``, ``lock_length`` in place), moves the
+    ramps' target rates on, and writes the constrained legs' system ``a_bb lambda = rhs``
+    and caps; returns how many legs are constrained (the first rows of the outputs)."""
+    n = mode.shape[0]
+    for i in range(n):  # a ramping drive's own force replaces its command
+        forces_out[i] = 0.0 if mode[i] == _RAMP else drive_n[i]
+    _leg_dynamics_kernel(
+        pose, twist, forces_out, base, top, g, m_p, ib, m_l, m_u, d_l, d_u, c0,
+        a_full, leg_acc, lengths, rates,
+    )  # fmt: skip
+    count = 0
+    for i in range(n):
+        if mode[i] == _RAMP and abs(rates[i]) < RAMP_DONE_M_S:
+            mode[i] = _BRAKED  # stopped: the brake engages where the leg is
+            lock_length[i] = lengths[i]
+        if mode[i] == _RAMP:  # np.sign(v) * np.maximum(|v| - decel h, 0), NaN kept
+            v = ramp_rate[i]
+            slower = abs(v) - decel_step
+            if not (slower >= 0.0 or slower != slower):
+                slower = 0.0
+            sign = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else (0.0 if v == 0.0 else v))
+            ramp_rate[i] = sign * slower
+        if mode[i] != _FREE:
+            legs[count] = i
+            count += 1
+    for k in range(count):
+        i = legs[k]
+        if mode[i] == _BRAKED:
+            target = -BAUMGARTE * (lengths[i] - lock_length[i]) / h_s
+            caps[k] = hold_n
+        else:
+            target = ramp_rate[i]
+            caps[k] = limit_n
+        rhs[k] = (target - rates[i]) / h_s - leg_acc[i]
+        for m in range(count):
+            a_bb[k, m] = a_full[i, legs[m]]
+    return count
+
+
+@_jit
+def _within_caps(lam: np.ndarray, caps: np.ndarray, count: int) -> bool:  # pragma: no cover
+    # an explicit loop, not all(<generator>): numba compiles loops, not generator arguments
+    for k in range(count):  # noqa: SIM110
+        if abs(lam[k]) > caps[k]:
+            return False
+    return True
+
+
+@_jit
+def _apply_constraint(  # pragma: no cover - compiled
+    lam: np.ndarray,
+    capped: np.ndarray,
+    count: int,
+    legs: np.ndarray,
+    mode: np.ndarray,
+    constraint_n: np.ndarray,
+    slipping: np.ndarray,
+    forces: np.ndarray,
+) -> None:
+    """``lambda`` onto the constrained legs' forces; a braked leg at its cap slips."""
+    for i in range(mode.shape[0]):
+        constraint_n[i] = 0.0
+        slipping[i] = False
+    for k in range(count):
+        i = legs[k]
+        constraint_n[i] = lam[k]
+        slipping[i] = capped[k] and mode[i] == _BRAKED
+        forces[i] += lam[k]
 
 
 class LegConstraints:
@@ -245,6 +356,18 @@ class LegConstraints:
         self.constraint_n = np.zeros(leg_count)  # lambda of the last substep (0 if free)
         self.slipping = np.zeros(leg_count, dtype=bool)
         self.active = False  # any leg not FREE: the period needs substeps and the solver
+        # work arrays of forces(): one set per object, reused every substep
+        n = leg_count
+        self._forces = np.zeros(n)
+        self._a_full = np.zeros((n, n))
+        self._leg_acc = np.zeros(n)
+        self._lengths = np.zeros(n)
+        self._rates = np.zeros(n)
+        self._legs = np.zeros(n, dtype=np.intp)
+        self._a_bb = np.zeros((n, n))
+        self._rhs = np.zeros(n)
+        self._caps = np.zeros(n)
+        self._no_cap = np.zeros(n, dtype=bool)
 
     def _update(self) -> None:
         self.active = bool(self._mode.any())
@@ -287,34 +410,32 @@ class LegConstraints:
         h_s: float,
     ) -> FloatArray:
         """Leg forces for the next substep of ``h_s``: ``drive_n`` for the free legs, the
-        solver's for the others. Completes ramps (a stopped leg's brake engages)."""
-        mode = self._mode
-        ramp = mode == _RAMP
-        base = np.where(ramp, 0.0, drive_n)  # a ramping drive's own force replaces its command
-        a_full, leg_acc, lengths, rates = leg_dynamics_compiled(dynamics, pose, twist, base)
-        done = ramp & (np.abs(rates) < RAMP_DONE_M_S)
-        if done.any():
-            mode[done] = _BRAKED
-            self.lock_length_m[done] = lengths[done]
-            ramp &= ~done
-        braked = mode == _BRAKED
-        v = self.ramp_rate_m_s
-        self.ramp_rate_m_s = np.where(
-            ramp, np.sign(v) * np.maximum(np.abs(v) - self.decel_m_s2 * h_s, 0.0), v
-        )
-        target = np.where(
-            braked, -BAUMGARTE * (lengths - self.lock_length_m) / h_s, self.ramp_rate_m_s
-        )
-        caps = np.where(braked, self.brake_hold_n, self.force_limit_n)
-        legs = np.flatnonzero(mode)
-        lam, capped = constraint_forces(a_full, leg_acc, rates, legs, target[legs], caps[legs], h_s)
-        self.constraint_n[:] = 0.0
-        self.constraint_n[legs] = lam
-        self.slipping[:] = False
-        self.slipping[legs] = capped
-        self.slipping &= braked
-        base[legs] += lam
-        return base
+        solver's for the others. Completes ramps (a stopped leg's brake engages).
+
+        Returns an array owned by this object, overwritten by the next call. The compiled
+        setup and apply steps compute what the numpy form (:func:`leg_dynamics`,
+        :func:`constraint_forces`) does, in the same floating-point operations; the solve
+        itself stays :func:`numpy.linalg.solve` (LAPACK), as there."""
+        d = dynamics
+        count = _constraint_setup(
+            self._mode, drive_n, pose, twist, d.base, d.top, d.g, d.m_p, d.inertia_body,
+            d.m_l, d.m_u, d.d_l, d.d_u, d.c0, self.lock_length_m, self.ramp_rate_m_s,
+            self.decel_m_s2 * h_s, h_s, self.brake_hold_n, self.force_limit_n,
+            self._forces, self._a_full, self._leg_acc, self._lengths, self._rates,
+            self._legs, self._a_bb, self._rhs, self._caps,
+        )  # fmt: skip
+        a_bb = self._a_bb[:count, :count]
+        rhs = self._rhs[:count]
+        caps = self._caps[:count]
+        lam = np.linalg.solve(a_bb, rhs)
+        capped = self._no_cap
+        if not _within_caps(lam, caps, count):  # a brake slips: the active-set solve
+            lam, capped = _capped_solve(a_bb, rhs, caps)
+        _apply_constraint(
+            lam, capped, count, self._legs, self._mode, self.constraint_n, self.slipping,
+            self._forces,
+        )  # fmt: skip
+        return self._forces
 
     def after_step(self, lengths_m: Callable[[], FloatArray]) -> None:
         """A slipping brake re-grips where the leg slipped to (``lengths_m``: the legs'

@@ -256,3 +256,96 @@ def integrate(  # pragma: no cover - compiled
         for i in range(6):
             pose[i] += (h / 6.0) * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
             twist[i] += (h / 6.0) * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
+
+
+# --- per-period helpers of the emulator (no numpy call overhead, no allocation) -------------
+# These reproduce numpy expressions of the readable code bit for bit: each is the same IEEE
+# operations in the same order (numba compiles without fast-math, so no reassociation and no
+# fused multiply-add). The BLAS products (``top @ R.T``, ``J @ twist``) stay in numpy: OpenBLAS
+# uses FMA kernels whose rounding a scalar loop would not reproduce.
+
+
+@_jit
+def rotation_from_trig(
+    cos3: np.ndarray, sin3: np.ndarray, out: np.ndarray
+) -> None:  # pragma: no cover
+    """``R = Rz(gamma) Ry(beta) Rx(alpha)`` from numpy's cos/sin of the angles, written as
+    :func:`plant_emulator.kinematics.rotation` writes it."""
+    ca, cb, cg = cos3[0], cos3[1], cos3[2]
+    sa, sb, sg = sin3[0], sin3[1], sin3[2]
+    out[0, 0] = cg * cb
+    out[0, 1] = cg * sb * sa - sg * ca
+    out[0, 2] = cg * sb * ca + sg * sa
+    out[1, 0] = sg * cb
+    out[1, 1] = sg * sb * sa + cg * ca
+    out[1, 2] = sg * sb * ca - cg * sa
+    out[2, 0] = -sb
+    out[2, 1] = cb * sa
+    out[2, 2] = cb * ca
+
+
+@_jit
+def leg_geometry(  # pragma: no cover - compiled
+    pose: np.ndarray, lever: np.ndarray, base: np.ndarray, lengths: np.ndarray, jac: np.ndarray
+) -> None:
+    """Leg lengths and the Jacobian from the lever arms ``r_i = R t_i`` (rows of ``lever``):
+    :meth:`plant_emulator.kinematics.Kinematics.legs` and ``jacobian`` in scalar form.
+
+    ``s = p + r - b``; the squared length sums in einsum's order on this data,
+    ``(s_x^2 + s_z^2) + s_y^2``; ``n = s / l``; ``r x n`` as :func:`numpy.cross` computes it.
+    """
+    for i in range(6):
+        sx = pose[0] + lever[i, 0] - base[i, 0]
+        sy = pose[1] + lever[i, 1] - base[i, 1]
+        sz = pose[2] + lever[i, 2] - base[i, 2]
+        length = math.sqrt((sx * sx + sz * sz) + sy * sy)
+        lengths[i] = length
+        nx, ny, nz = sx / length, sy / length, sz / length
+        rx, ry, rz = lever[i, 0], lever[i, 1], lever[i, 2]
+        jac[i, 0] = nx
+        jac[i, 1] = ny
+        jac[i, 2] = nz
+        jac[i, 3] = ry * nz - rz * ny
+        jac[i, 4] = rz * nx - rx * nz
+        jac[i, 5] = rx * ny - ry * nx
+
+
+STEP_OK, STEP_BAD_FORCE, STEP_DIVERGED = 0, 1, 2
+
+
+@_jit
+def step_state(  # pragma: no cover - compiled
+    pose: np.ndarray,
+    twist: np.ndarray,
+    new_pose: np.ndarray,
+    new_twist: np.ndarray,
+    f: np.ndarray,
+    h: float,
+    substeps: int,
+    method: int,
+    base: np.ndarray,
+    top: np.ndarray,
+    g: np.ndarray,
+    m_p: float,
+    ib: np.ndarray,
+    m_l: float,
+    m_u: float,
+    d_l: float,
+    d_u: float,
+    c0: float,
+) -> int:
+    """:func:`integrate` from ``pose``/``twist`` into ``new_pose``/``new_twist`` (the old state
+    stays intact); ``STEP_BAD_FORCE`` for a non-finite force (nothing integrated),
+    ``STEP_DIVERGED`` for a non-finite result."""
+    for i in range(6):
+        if not math.isfinite(f[i]):
+            return STEP_BAD_FORCE
+        new_pose[i] = pose[i]
+        new_twist[i] = twist[i]
+    integrate(
+        new_pose, new_twist, f, h, substeps, method, base, top, g, m_p, ib, m_l, m_u, d_l, d_u, c0
+    )
+    for i in range(6):
+        if not (math.isfinite(new_pose[i]) and math.isfinite(new_twist[i])):
+            return STEP_DIVERGED
+    return STEP_OK

@@ -42,6 +42,12 @@ def _vector(name: str, value: ArrayLike, size: int) -> FloatArray:
     return arr.copy()
 
 
+def _read_only(arr: FloatArray) -> FloatArray:
+    view = arr.view()
+    view.flags.writeable = False
+    return view
+
+
 def _kernel_args(d: Dynamics) -> tuple[object, ...]:
     """The platform constants in the order the compiled kernel takes them."""
     return (d.base, d.top, d.g, d.m_p, d.inertia_body, d.m_l, d.m_u, d.d_l, d.d_u, d.c0)
@@ -87,6 +93,19 @@ class Plant:
         self.time_s = 0.0
         self._pose = np.array(params.home_pose, dtype=float)
         self._twist = np.zeros(6)
+        # the compiled step writes the new state here, then the two swap (no allocation)
+        self._next_pose = np.empty(6)
+        self._next_twist = np.empty(6)
+        self._version = 0  # bumped on every state change: the leg state below is of one state
+        self._geometry_version = -1
+        self._trig = np.empty((2, 3))
+        self._rot = np.empty((3, 3))
+        self._lever = np.empty((6, 3))
+        self._lengths = np.empty(6)
+        self._jac = np.empty((6, 6))
+        self._rates = np.empty(6)
+        self._lengths_view = _read_only(self._lengths)
+        self._rates_view = _read_only(self._rates)
         self.set_state(self._pose if pose is None else pose, twist)
 
     @classmethod
@@ -111,6 +130,7 @@ class Plant:
                 f"[{lo}, {hi}] m"
             )
         self._pose, self._twist = p, nu
+        self._version += 1
 
     @property
     def pose(self) -> FloatArray:
@@ -127,11 +147,31 @@ class Plant:
 
     @property
     def leg_lengths(self) -> FloatArray:
-        return self.kinematics.inverse(self._pose)
+        return self.leg_state()[0].copy()
 
     @property
     def leg_velocities(self) -> FloatArray:
-        return self.kinematics.jacobian(self._pose) @ self._twist
+        return self.leg_state()[1].copy()
+
+    def leg_state(self) -> tuple[FloatArray, FloatArray]:
+        """``(leg_lengths, leg_velocities)`` as read-only views, computed once per state and
+        overwritten in place when the state changes (copy what must outlive a step).
+
+        The same floating-point results as ``kinematics.inverse(pose)`` and
+        ``kinematics.jacobian(pose) @ twist``: numpy's cos/sin and BLAS products, the
+        elementwise rest compiled (:func:`kernel.leg_geometry`), without their temporaries."""
+        if self._geometry_version != self._version:
+            pose = self._pose
+            trig = self._trig
+            np.cos(pose[3:], out=trig[0])
+            np.sin(pose[3:], out=trig[1])
+            kernel.rotation_from_trig(trig[0], trig[1], self._rot)
+            kin = self.kinematics
+            np.matmul(kin.top, self._rot.T, out=self._lever)
+            kernel.leg_geometry(pose, self._lever, kin.base, self._lengths, self._jac)
+            np.matmul(self._jac, self._twist, out=self._rates)
+            self._geometry_version = self._version
+        return self._lengths_view, self._rates_view
 
     def terms(self) -> DynamicsTerms:
         return self.dynamics.terms(self._pose, self._twist)
@@ -184,23 +224,39 @@ class Plant:
             raise StateError(f"dt_s: value {dt_s!r} must be a finite number > 0")
         self._step(f, float(dt_s))
 
-    def _step(self, f: FloatArray, dt_s: float) -> None:
-        h = dt_s / self.substeps
+    def _step(self, f: FloatArray, dt_s: float, substeps: int | None = None) -> None:
+        """The work of :meth:`step` for six forces of the right shape (``substeps``: this call
+        only, default :attr:`substeps`); checks that they and the result are finite."""
+        n = self.substeps if substeps is None else substeps
+        h = dt_s / n
         if self.backend == "compiled":
-            pose, twist = self._pose.copy(), self._twist.copy()
+            pose, twist = self._next_pose, self._next_twist
             method = 0 if self.integrator == "rk4" else 1
-            kernel.integrate(pose, twist, f, h, self.substeps, method, *self._kernel_args)
+            status = kernel.step_state(
+                self._pose, self._twist, pose, twist, f, h, n, method, *self._kernel_args
+            )
+            if status == kernel.STEP_BAD_FORCE:
+                raise StateError(f"forces_n: non-finite value in {f.tolist()}")
+            self._next_pose, self._next_twist = self._pose, self._twist
         else:
-            pose, twist = self._numpy_steps(f, h)
-        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(twist))):
+            if not np.all(np.isfinite(f)):
+                raise StateError(f"forces_n: non-finite value in {f.tolist()}")
+            pose, twist = self._numpy_steps(f, h, n)
+            status = (
+                kernel.STEP_OK
+                if np.all(np.isfinite(pose)) and np.all(np.isfinite(twist))
+                else kernel.STEP_DIVERGED
+            )
+        if status == kernel.STEP_DIVERGED:
             raise StateError(f"integration diverged at t = {self.time_s:.6f} s")
         self._pose, self._twist = pose, twist
+        self._version += 1
         self.time_s += dt_s
 
-    def _numpy_steps(self, f: FloatArray, h: float) -> tuple[FloatArray, FloatArray]:
+    def _numpy_steps(self, f: FloatArray, h: float, substeps: int) -> tuple[FloatArray, FloatArray]:
         pose, twist = self._pose, self._twist
         advance = self._rk4 if self.integrator == "rk4" else self._symplectic
-        for _ in range(self.substeps):
+        for _ in range(substeps):
             pose, twist = advance(pose, twist, f, h)
         return pose, twist
 
