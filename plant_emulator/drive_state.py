@@ -67,6 +67,15 @@ RAMP_COMPLETE: dict[State, Event] = {
 }
 
 
+_TRANSITION_CACHE_LIMIT = 4096
+"""Entries kept in :data:`_TRANSITIONS`; beyond (random controlwords, fuzzing) the table is
+consulted directly."""
+_TRANSITIONS: dict[tuple[str, int, int], tuple[Command | None, State]] = {}
+"""``(state name, controlword, previous controlword) -> (command, next state)``, filled from
+:func:`command_from_controlword` and :func:`next_state` as met: a per-cycle lookup whose key
+hashes in C (an Enum member's ``__hash__`` is Python code)."""
+
+
 class DriveStateMachine:
     """One drive's CiA 402 state: controlwords and events in, state out.
 
@@ -80,10 +89,16 @@ class DriveStateMachine:
 
     def controlword(self, controlword: int) -> Command | None:
         """Process the controlword of one command frame; returns the decoded command."""
-        command = command_from_controlword(controlword, self.previous_controlword)
+        key = (self.state._name_, controlword, self.previous_controlword)
+        entry = _TRANSITIONS.get(key)
+        if entry is None:
+            command = command_from_controlword(controlword, self.previous_controlword)
+            entry = (command, next_state(self.state, command))
+            if len(_TRANSITIONS) < _TRANSITION_CACHE_LIMIT:
+                _TRANSITIONS[key] = entry
         self.previous_controlword = controlword
-        self.state = next_state(self.state, command)
-        return command
+        self.state = entry[1]
+        return entry[0]
 
     def event(self, event: Event) -> bool:
         """Apply an automatic transition; ``True`` if the state changed."""

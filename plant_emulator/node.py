@@ -94,6 +94,10 @@ _INJECTED_REGISTER: dict[int, int] = {
 }
 _COMM_REGISTER = int(ErrorRegister.GENERIC | ErrorRegister.COMMUNICATION)
 _STATUSWORD = {(s, w): statusword(s, warning=w) for s in State for w in (False, True)}
+# the same by member name: a str key hashes in C, an Enum member's __hash__ is Python code
+_STATUSWORD_BY_NAME = {s.name: (_STATUSWORD[s, False], _STATUSWORD[s, True]) for s in State}
+# the two RAMP_STATES, which _physics tests by identity (no hashing)
+_QUICK_STOP, _FAULT_REACTION = State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE
 
 
 def brake_release_periods(brake_release_s: float, period_s: float) -> int:
@@ -306,8 +310,11 @@ class EmulatorNode:
         drives = self._drives
         constraints = self.driven.constraints
         for i, d in enumerate(drives):  # stopping ramps that ended during the last period
-            ended = constraints.mode(i) is LegMode.BRAKED
-            if self._ramp_ran[i] and d.state in RAMP_STATES and ended:
+            if (
+                self._ramp_ran[i]
+                and d.state in RAMP_STATES
+                and constraints.mode(i) is LegMode.BRAKED
+            ):
                 d.event(RAMP_COMPLETE[d.state])
         if sync:
             self._missed_syncs = 0
@@ -315,15 +322,15 @@ class EmulatorNode:
         else:
             self._missed_syncs += 1
             self._warning = [False] * len(drives)
-        plant = self.driven.plant
-        lengths = plant.leg_lengths
-        rates = plant.leg_velocities
+        # read-only views of the plant's leg state, valid until the advance below
+        lengths, rates = self.driven.plant.leg_state()
         if self._fresh:  # the brakes engaged at construction grip where the legs are now
             self._fresh = False
             braked = np.array(constraints.braked(), dtype=bool)
             constraints.lock_length_m[braked] = lengths[braked]
-        self._watchdogs(sync, lengths)
-        self._physics(lengths, rates)
+        lengths_m = lengths.tolist()  # Python floats: the per-leg code below indexes them
+        self._watchdogs(sync, lengths_m)
+        self._physics(lengths_m, rates.tolist())
         if sync:
             self._feedback(cycle, lengths, rates)  # type: ignore[arg-type]
         if self.heartbeat_due is not None:
@@ -357,7 +364,7 @@ class EmulatorNode:
                 self._emcy(i, EmcyCode.NO_ERROR, 0, EmcyReason.NONE)  # error reset
         pending.clear()
 
-    def _watchdogs(self, sync: bool, lengths: FloatArray) -> None:
+    def _watchdogs(self, sync: bool, lengths: list[float]) -> None:
         lo, hi = self._stroke
         for i, d in enumerate(self._drives):
             if d.state is not State.OPERATION_ENABLED:
@@ -377,55 +384,63 @@ class EmulatorNode:
                     EmcyReason.STROKE_LIMIT,
                 )
 
-    def _physics(self, lengths: FloatArray, rates: FloatArray) -> None:
+    def _physics(self, lengths: list[float], rates: list[float]) -> None:
         """Force command and brake / ramp of each leg for the state it is in."""
         constraints = self.driven.constraints
         force = self._force_cmd
+        enabled, release_left, ramp_ran = self._enabled, self._release_left, self._ramp_ran
         for i, d in enumerate(self._drives):
             state = d.state
             if state is State.OPERATION_ENABLED:
-                if not self._enabled[i]:
-                    self._enabled[i] = True
-                    self._release_left[i] = self._release_periods
+                if not enabled[i]:
+                    enabled[i] = True
+                    release_left[i] = self._release_periods
                 if self._mode[i] == MODE_CST:
                     force[i] = self._applied[i]
-                    if self._release_left[i] > 0:
-                        self._release_left[i] -= 1
-                        constraints.engage(i, float(lengths[i]))
+                    if release_left[i] > 0:
+                        release_left[i] -= 1
+                        constraints.engage(i, lengths[i])
                     elif constraints.active and constraints.mode(i) is not LegMode.FREE:
                         constraints.release(i)
                 else:  # not a force mode: no force, brake on, released again only after CST
                     force[i] = 0.0
-                    self._release_left[i] = self._release_periods
-                    constraints.engage(i, float(lengths[i]))
+                    release_left[i] = self._release_periods
+                    constraints.engage(i, lengths[i])
                 continue
-            self._enabled[i] = False
+            enabled[i] = False
             force[i] = 0.0
-            ramp = state in RAMP_STATES
-            self._ramp_ran[i] = ramp  # reported for one SYNC at least, then completed
+            ramp = state is _QUICK_STOP or state is _FAULT_REACTION
+            ramp_ran[i] = ramp  # reported for one SYNC at least, then completed
             if ramp:
-                constraints.start_ramp(i, float(rates[i]))  # no-op if braked or ramping
+                constraints.start_ramp(i, rates[i])  # no-op if braked or ramping
             else:
-                constraints.engage(i, float(lengths[i]))
-        self.driven.command(force)
+                constraints.engage(i, lengths[i])
+        self.driven.hold(force)
 
     def _feedback(self, cycle: int, lengths: FloatArray, rates: FloatArray) -> None:
         plant = self.driven.plant
         if self.on_truth is not None:
             self.on_truth(cycle, self.sim_time_s, plant.pose, self.driven.drives.force_n.copy())
-        pos, vel = self.driven.drives.measure(lengths, rates)
+        pos, vel = self.driven.drives.measure_into(lengths, rates)
         if self.feedback_filter is not None:
             pos, vel = self.feedback_filter(cycle, pos, vel)
+        positions, velocities = pos.tolist(), vel.tolist()
         counter = cycle % 16
+        encode, fd, drives, warning = (
+            self.protocol.encode_feedback,
+            self.fd,
+            self._drives,
+            self._warning,
+        )
         for i, leg in enumerate(self.legs):
             try:
-                msg = self.protocol.encode_feedback(
+                msg = encode(
                     leg,
-                    position_m=float(pos[i]),
-                    velocity_m_s=float(vel[i]),
-                    status=_STATUSWORD[self._drives[i].state, self._warning[i]],
+                    position_m=positions[i],
+                    velocity_m_s=velocities[i],
+                    status=_STATUSWORD_BY_NAME[drives[i].state._name_][warning[i]],
                     counter=counter,
-                    fd=self.fd,
+                    fd=fd,
                 )
             except EncodeError as exc:  # leg beyond what the wire carries: counted, not sent
                 self.encode_errors.append(f"cycle {cycle}: {exc}")
