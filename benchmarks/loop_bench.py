@@ -24,6 +24,7 @@ from hil.controller_node import ControllerNode
 from hil.demo import run_demo
 from hil.lockstep import LoopConfig
 from hil.protocol.cia402 import State
+from hil.protocol.codec import Decoded
 from plant_emulator.brake import LegMode
 from plant_emulator.node import EmulatorNode
 
@@ -228,7 +229,9 @@ def _hold_frames(
     decoder = protocol.decoder()
     for leg, msg in sorted(last_commands.items()):
         decoded = decoder.decode(msg)
-        values = decoded.values  # type: ignore[union-attr]
+        if not isinstance(decoded, Decoded):  # the run's own frame: cannot happen
+            raise RuntimeError(f"hold frames: {decoded}")
+        values = decoded.values
         frames.append(
             protocol.encode_unit_frame(
                 leg,
@@ -237,7 +240,7 @@ def _hold_frames(
                 mode=int(values["mode"]),
                 c_dq=float(values["c_dq"]),
                 c_dq_rate=float(values["c_dq_rate"]),
-                counter=(int(decoded.counter) + n) % 16,  # type: ignore[union-attr]
+                counter=((decoded.counter or 0) + n) % 16,
             )
         )
     return frames
