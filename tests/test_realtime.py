@@ -282,7 +282,9 @@ def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_pat
     assert len(log.frames) == stats["recording"]["frames_recorded"]
     assert stats["recording"]["frames_recorded"] >= 13 * rt["cycles_run"] * 0.5
     if done.returncode == 0:
-        assert stats["phase"] == "inactive" and "Table 2" in (out / "table2.md").read_text()
+        assert stats["phase"] == "inactive"
+        table = json.loads((out / "results.json").read_text())["fafs"]
+        assert {"X", "dq1", "eps6"} <= set(table) and all(v > 0 for v in table.values())
         assert done.stderr.strip() == "" or "refused" in done.stderr
     else:  # a loaded machine: the trip and its reason, on one line
         line = done.stderr.strip().splitlines()[-1]
