@@ -221,6 +221,9 @@ class ControllerNode:
         self._own_feedback_ids = {
             protocol.message(fb_pattern.format(leg=leg)).frame_id: leg for leg in self.ports
         }
+        self._own_unit_ids = frozenset(
+            protocol.message(ex_pattern.format(leg=leg)).frame_id for leg in self.ports
+        )
         self._command_watch = [p for p in self.ports.values() if p.desired_all is not None]
         # every node watches all six drives' states: a drive that leaves operation enabled
         # stops every controller process (one that hosts other legs too), and the master ends
@@ -395,6 +398,11 @@ class ControllerNode:
                 return
             self.rejections["not_subscribed"] += 1
             return
+        if not msg.is_rx and fid in self._own_unit_ids:
+            # our own unit frame back (a co-hosted neighbour's exchange): its alive-counter
+            # gaps are the cycles this node chose not to send (a law that gave no force, a
+            # deadline), not frames the bus lost -- those the drives' watchdogs see
+            self.decoder.reset(fid)
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
             self.rejections[result.reason.value] += 1

@@ -289,6 +289,13 @@ def realtime_master(
                 busy += perf() - t
             else:
                 cycle_span.add((monotonic() - now) * 1e6)
+                # what is already queued (our own unit frames back: the neighbours' exchange
+                # of this cycle, heartbeats) is handled now, in the slack, not after the next
+                # SYNC, where it would hold the GIL while the drives answer
+                t = perf()
+                while (msg := bus.recv(timeout=0)) is not None:
+                    node.handle(msg)
+                busy += perf() - t
             compute.add(busy * 1e6)
             slack_until = next_deadline - SLACK_MARGIN_S
             if recorder is not None:

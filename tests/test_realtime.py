@@ -350,3 +350,41 @@ def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
     assert rec["peak_backlog"] >= 1
     assert len(read_log(tmp_path / "emu.mcap").frames) > 0
     assert np.isfinite(stats.extra["realtime"]["sync_lateness_us"]["p50"])
+
+
+def test_own_unit_frames_skipped_by_this_node_are_not_counter_jumps() -> None:
+    """A node that sends no unit frame in a cycle (a deadline, a law that gave no force) sees
+    the gap in its own frames coming back; that is not a frame lost on the bus. The same gap
+    in a frame of another process's leg is."""
+    from hil.controller_node import ControllerNode
+    from hil.controllers.base import make_leg_units
+
+    setup = lockstep.prepare(LoopConfig(duration_s=0.01))
+    units = make_leg_units("fafs", {}, period_s=setup.period_s)
+    proto = setup.protocol
+    with can.Bus(interface="virtual", channel=f"echo-{uuid.uuid4().hex}") as bus:
+        node = ControllerNode(
+            {leg: units[leg - 1] for leg in (1, 2, 3)},
+            setup.desired,
+            bus,
+            proto,
+            fd=True,
+            period_s=setup.period_s,
+            force_limit_n=5e4,
+        )
+        node.send_sync(0)
+
+        def unit(leg: int, counter: int, *, rx: bool) -> can.Message:
+            msg = proto.encode_unit_frame(
+                leg, force_n=0.0, controlword=6, mode=10, c_dq=0.0, c_dq_rate=0.0, counter=counter
+            )
+            msg.is_rx = rx
+            return msg
+
+        for counter in (0, 2, 5, 9):  # cycles 1, 3, 4, 6, 7, 8 not sent by this node
+            node.handle(unit(2, counter, rx=False))
+        assert node.decoder.jumps_accepted == 0
+        assert node.decoder.rejections.total() == 0
+        for counter in (0, 2):  # leg 4 (a neighbour of leg 3) is hosted elsewhere
+            node.handle(unit(4, counter, rx=True))
+        assert node.decoder.jumps_accepted == 1 and node.decoder.lost_frames == 1
