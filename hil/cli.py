@@ -335,7 +335,7 @@ def _realtime_options(args: argparse.Namespace) -> object:
     if not args.realtime and (args.rt_priority is not None or args.cpu is not None):
         raise ConfigError("--rt-priority and --cpu need --realtime")
     cpus = parse_cpu_list(args.cpu) if args.cpu is not None else None
-    return RealtimeOptions(rt_priority=args.rt_priority, cpus=cpus)
+    return RealtimeOptions(rt_priority=args.rt_priority, cpus=cpus, mlock=True)
 
 
 def _add_record_argument(parser: argparse.ArgumentParser) -> None:

@@ -65,7 +65,7 @@ class RealtimeOptions:
 
     rt_priority: int | None = None  # SCHED_FIFO priority 1..99; None: the default scheduler
     cpus: tuple[int, ...] | None = None  # affinity; None: every CPU
-    mlock: bool = True  # mlockall, where permitted
+    mlock: bool = False  # mlockall (the CLI's realtime runs: on), where permitted
     gc_control: bool = True  # freeze after set-up, collect only in slack
     warm_up: bool = True  # a short lock-step run before the enable handshake
     integrate_in_slack: bool = True  # emulator: the plant's integration after the commands
