@@ -61,6 +61,7 @@ def _one(rate: float, out: Path, opts: dict[str, Any], off: str | None) -> dict[
         warm_up=off != "warm_up",
         defer_recording=off != "deferred_recording",
         integrate_in_slack=off != "advance_in_slack",
+        mlock=True,  # as `hil demo --realtime`
     )
     import contextlib
     import io
