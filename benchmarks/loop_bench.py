@@ -107,8 +107,8 @@ def controller_replay_us(
     node = ControllerNode(
         dict(enumerate(units, start=1)),
         desired,
-        _NullBus(),
-        template.protocol,  # type: ignore[arg-type]
+        _NullBus(),  # type: ignore[arg-type]
+        template.protocol,
         fd=template.fd,
         period_s=template.period_s,
         force_limit_n=template.force_limit_n,
@@ -137,7 +137,12 @@ def _row(profile: str, controller: str, us: np.ndarray) -> str:
 
 def main() -> None:
     head = f"{'profile':14} {'controller':10} {'mean':>7} {'p50':>7} {'p99':>7} {'max':>8}"
-    cases = (("fd-1M-8M", "fafs"), ("classical-1M", "fafs"), ("fd-1M-8M", "pid"))
+    cases = (
+        ("fd-1M-8M", "fafs"),
+        ("classical-1M", "fafs"),
+        ("fd-1M-8M", "pid"),
+        ("fd-1M-8M", "ccc"),
+    )
     print("Controller compute per cycle, six leg units, decode + law + encode (us)")
     print("(a) the controller node alone, replaying the frames it received, on a null bus:")
     print(head)

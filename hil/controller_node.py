@@ -43,8 +43,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence, Set
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import can
@@ -77,6 +78,8 @@ from hil.protocol.codec import (
     Protocol,
     Reason,
 )
+from hil.protocol.fastpath import Receiver
+from hil.protocol.layout import COUNTER_SIGNAL
 from hil.safe_stop import Ramp, load_config
 
 MODE_CST = 10  # CiA 402 cyclic synchronous torque (force) mode
@@ -88,9 +91,23 @@ CONTROLWORD_ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
 _BRAKED = frozenset({State.SWITCH_ON_DISABLED, State.FAULT, State.NOT_READY_TO_SWITCH_ON})
 _FAULTED = frozenset({State.FAULT, State.FAULT_REACTION_ACTIVE})
 
+_NO_EXCHANGE = Exchange(0.0, 0.0)  # a neighbour never heard from (immutable, shared)
+_FEEDBACK_ORDER = (COUNTER_SIGNAL, "status", "position_m", "velocity_m_s")
+_EXCHANGE_ORDER = (COUNTER_SIGNAL, "c_dq", "c_dq_rate")
+_UNIT_ORDER = (*_EXCHANGE_ORDER, "force_n")
+_NO_LEGS: frozenset[int] = frozenset()
+_NO_EVENTS: Mapping[str, int] = MappingProxyType(
+    dict.fromkeys(("counter_jump", "stale", "crc_failure", "sync_overrun"), 0)
+)
+
 CycleHook = Callable[[int, int, float, LegUnit], None]
 """Called after each command of the control law on the trajectory: (trajectory step, leg,
 force_n, unit) -- for logging only. The step is the cycle minus the activation cycle."""
+
+
+def _never(msg: can.Message) -> None:
+    """The receiver of a frame without E2E: every frame takes the checked path."""
+    return None
 
 
 def neighbours(leg: int, leg_count: int = 6) -> tuple[int, int]:
@@ -137,10 +154,22 @@ class LegPort:
     pending_desired: Desired | None = None  # classical: desired of the prepared cycle
 
     def store(self, leg: int, cycle: int, value: Exchange) -> None:
-        per_cycle = self.received.setdefault(leg, {})
+        """Keep ``value`` as the neighbour's exchange of ``cycle``; forget every one older
+        than ``cycle - 2`` (no list built per frame)."""
+        per_cycle = self.received.get(leg)
+        if per_cycle is None:
+            per_cycle = self.received[leg] = {}
         per_cycle[cycle] = value
-        for old in [c for c in per_cycle if c < cycle - 2]:
-            del per_cycle[old]
+        if cycle - 3 in per_cycle:  # the steady state: cycles k-3 .. k held, k-3 goes
+            del per_cycle[cycle - 3]
+            if len(per_cycle) == 3 and cycle - 1 in per_cycle and cycle - 2 in per_cycle:
+                return  # exactly k-2 .. k left: nothing older
+        keep = cycle - 2
+        while True:
+            oldest = min(per_cycle)
+            if oldest >= keep:
+                return
+            del per_cycle[oldest]
 
     def fresh(self, leg: int, cycle: int) -> bool:
         per_cycle = self.received.get(leg)
@@ -148,11 +177,12 @@ class LegPort:
 
     def neighbour(self, leg: int, cycle: int) -> tuple[Exchange, bool]:
         """The neighbour's exchange of ``cycle``, else the last one held (stale)."""
-        got = self.received.get(leg, {}).get(cycle)
+        per_cycle = self.received.get(leg)
+        got = None if per_cycle is None else per_cycle.get(cycle)
         if got is not None:
             self.held[leg] = got
             return got, True
-        return self.held.get(leg, Exchange(0.0, 0.0)), False
+        return self.held.get(leg, _NO_EXCHANGE), False
 
 
 class ControllerNode:
@@ -301,7 +331,42 @@ class ControllerNode:
         self._emcy_text: dict[int, str] = {}  # leg -> the last EMCY's description
         self._events_seen: dict[str, int] = {}
         self._overruns = 0
+        self._events_marker = (0, 0, 0)  # decoder events + overruns at the last cycle's end
         self._gain_every = int(self.monitor.config["gains"]["every_cycles"])
+        self._legs = frozenset(self.ports)
+        # The hot path (handle()): a unit's own feedback and its neighbours' exchange frames,
+        # decoded by the decoder's compiled receivers straight into the values the handler
+        # takes; any frame that is not the common good one goes through decode() as before.
+        self._hot: dict[int, tuple[Receiver, Callable[[Any, tuple[Any, ...]], None], Any]] = {}
+        self._hot_order: dict[int, tuple[str, ...]] = {}
+        ex_order = _UNIT_ORDER if fd else _EXCHANGE_ORDER
+        for fid, port in self._feedback.items():
+            self._add_hot(fid, _FEEDBACK_ORDER, self._on_feedback, port)
+        for fid, (nb, listeners) in self._exchange.items():
+            entry = (nb, listeners, self._command_ids[fid] if fd else 0)
+            self._add_hot(fid, ex_order, self._on_exchange, entry)
+        # typed encoders of the law's frames, one compiled call each (the same bytes as
+        # encode_unit_frame / encode_command / encode_exchange)
+        self._framers = {
+            leg: protocol.framer(UNIT if fd else COMMAND, leg) for leg in self.ports
+        }
+        self._exchange_framers = (
+            {} if fd else {leg: protocol.framer(EXCHANGE, leg) for leg in self.ports}
+        )
+
+    def _add_hot(
+        self,
+        fid: int,
+        order: tuple[str, ...],
+        handler: Callable[[Any, tuple[Any, ...]], None],
+        target: Any,
+    ) -> None:
+        layout = self.protocol.by_id(fid)
+        receive: Receiver = _never
+        if layout is not None and layout.is_e2e:  # (the contract has E2E on every one)
+            receive = self.decoder.receiver(layout.name, order)
+        self._hot[fid] = (receive, handler, target)
+        self._hot_order[fid] = order
 
     @property
     def unexpected(self) -> int:
@@ -320,7 +385,8 @@ class ControllerNode:
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self._listened)]
 
     def _send(self, msg: can.Message) -> None:
-        msg.timestamp = max(self.cycle, 0) * self.period_s
+        cycle = self.cycle
+        msg.timestamp = (cycle if cycle > 0 else 0) * self.period_s
         self.bus.send(msg)
 
     # --- start-up handshake ------------------------------------------------------------------
@@ -389,6 +455,12 @@ class ControllerNode:
     def handle(self, msg: can.Message) -> None:
         """React to one received frame; a bad or unexpected frame is counted, never raised."""
         fid = msg.arbitration_id
+        hot = self._hot.get(fid)
+        if hot is not None:
+            values = hot[0](msg)  # every check of decode(); None: not the common good frame
+            if values is not None:
+                hot[1](hot[2], values)
+                return
         if fid not in self._listened:  # (an extended or error frame on a listened id: decoder)
             if not msg.is_rx and not msg.is_error_frame:
                 self.own_echoes += 1  # our own frame back (receive_own_messages): not news
@@ -401,22 +473,10 @@ class ControllerNode:
             if len(self.rejected) < 1000:
                 self.rejected.append(str(result))
             return
-        port = self._feedback.get(fid)  # the hot path first: feedback, then exchange
-        if port is not None:
-            self._on_feedback(port, result)
+        if hot is not None:  # a hot frame the receiver left to decode() (first frame, a jump)
+            decoded = result.values
+            hot[1](hot[2], tuple(decoded[name] for name in self._hot_order[fid]))
             return
-        ex = self._exchange.get(fid)
-        if ex is not None:
-            nb, ports = ex
-            values = result.values
-            value = Exchange(float(values["c_dq"]), float(values["c_dq_rate"]))
-            cycle = self._cycle_of(int(result.counter or 0))
-            for p in ports:
-                p.store(nb, cycle, value)
-                if not self.fd:
-                    self._try_finish(p)
-            if not self.fd:
-                return  # classical EXCHANGE frames carry no command
         if fid == self._sync_id:
             if not self.sync_master:
                 self._on_sync(int(result.values["cycle_counter"]))
@@ -453,6 +513,27 @@ class ControllerNode:
             self._note_command(leg, int(result.counter))
         if leg is not None and self._command_watch and result.counter is not None:
             commanded = (self._cycle_of(int(result.counter)), float(result.values["force_n"]))
+            for p in self._command_watch:
+                p.commands[leg] = commanded
+
+    def _on_exchange(self, entry: tuple[int, list[LegPort], int], values: tuple[Any, ...]) -> None:
+        """A neighbour's EXCHANGE (classical) or UNIT frame (fd: it also carries the leg's
+        command, which the master counts for the cycle and ``needs_all_feedback`` units see)."""
+        nb, ports, leg = entry
+        counter = int(values[0])
+        value = Exchange(float(values[1]), float(values[2]))
+        cycle = self._cycle_of(counter)
+        if not self.fd:
+            for p in ports:
+                p.store(nb, cycle, value)
+                self._try_finish(p)
+            return  # classical EXCHANGE frames carry no command
+        for p in ports:
+            p.store(nb, cycle, value)
+        if self.sync_master:
+            self._note_command(leg, counter)
+        if self._command_watch:
+            commanded = (cycle, float(values[3]))
             for p in self._command_watch:
                 p.commands[leg] = commanded
 
@@ -517,10 +598,14 @@ class ControllerNode:
         return self.cycle - ((self.cycle - counter) % 16)
 
     def _note_command(self, leg: int, counter: int) -> None:
-        for cycle in (self.cycle, self.cycle - 1):
-            if cycle >= 0 and cycle % 16 == counter and cycle in self._commands_seen:
-                self._commands_seen[cycle].add(leg)
-                return
+        seen = self._commands_seen
+        cycle = self.cycle
+        if cycle >= 0 and cycle % 16 == counter and cycle in seen:
+            seen[cycle].add(leg)
+            return
+        cycle -= 1
+        if cycle >= 0 and cycle % 16 == counter and cycle in seen:
+            seen[cycle].add(leg)
 
     # --- lifecycle ---------------------------------------------------------------------------
     def step_of(self, cycle: int) -> int | None:
@@ -531,20 +616,33 @@ class ControllerNode:
     def _end_of_cycle(self, cycle: int) -> None:
         """After cycle ``cycle``'s traffic (at the next SYNC): the per-cycle checks."""
         d = self.decoder
-        counts = {
-            "counter_jump": d.jumps_accepted + d.rejections[Reason.COUNTER_JUMP],
-            "stale": d.rejections[Reason.STALE],
-            "crc_failure": d.rejections[Reason.BAD_CRC],
-            "sync_overrun": self._overruns,
-        }
-        events = {k: v - self._events_seen.get(k, 0) for k, v in counts.items()}
-        self._events_seen = counts
-        if self.phase is Phase.FAULT or self.finished:
+        marker = (d.jumps_accepted, d.rejected, self._overruns)
+        if marker == self._events_marker:
+            events = _NO_EVENTS  # no rejection, accepted jump or overrun since the last cycle
+        else:
+            self._events_marker = marker
+            rejections = d.rejections
+            counts = {
+                "counter_jump": d.jumps_accepted + rejections[Reason.COUNTER_JUMP],
+                "stale": rejections[Reason.STALE],
+                "crc_failure": rejections[Reason.BAD_CRC],
+                "sync_overrun": self._overruns,
+            }
+            events = {k: v - self._events_seen.get(k, 0) for k, v in counts.items()}
+            self._events_seen = counts
+        phase = self.lifecycle.phase
+        if phase is Phase.FAULT or self.finished:
             return
-        fed = {leg for leg, p in self.ports.items() if p.fed_cycle == cycle}
-        late = {leg for leg, p in self.ports.items() if p.late_cycle == cycle}
-        if self.phase is Phase.INACTIVE:
-            fed = set(self.ports)  # before activation the enable timeout supervises feedback
+        ports = self.ports.values()
+        if phase is Phase.INACTIVE:
+            fed: Set[int] = self._legs  # before activation the enable timeout supervises feedback
+        elif all(p.fed_cycle == cycle for p in ports):
+            fed = self._legs
+        else:
+            fed = {leg for leg, p in self.ports.items() if p.fed_cycle == cycle}
+        late: Set[int] = _NO_LEGS
+        if any(p.late_cycle == cycle for p in ports):
+            late = {leg for leg, p in self.ports.items() if p.late_cycle == cycle}
         for trip in self.monitor.end_of_cycle(cycle, fed, late, events):
             self._apply(trip)
 
@@ -668,31 +766,36 @@ class ControllerNode:
         return self.lifecycle.as_records()
 
     # --- feedback ------------------------------------------------------------------------------
-    def _accept_feedback(self, port: LegPort, fb: Decoded) -> Measurement | None:
-        """Own feedback of the current cycle: state, measurement and the feedback checks.
-        ``None`` if it is not this cycle's (late: counted) or a second one."""
+    def _accept_feedback(
+        self, port: LegPort, counter: int, status: int, q_m: float, q_dot_m_s: float
+    ) -> Measurement | None:
+        """Own feedback (alive counter, statusword, position, velocity) of the current cycle:
+        state, measurement and the feedback checks. ``None`` if it is not this cycle's (late:
+        counted) or a second one."""
         k = self.cycle
-        if k < 0 or fb.counter != k % 16:
+        if k < 0 or counter != k % 16:
             port.late_cycle = k
             port.stats.feedback_late += 1
             if port.fed_cycle != k:  # too late to control with, but the drive state is news
-                port.drive_state = state_from_statusword(int(fb.values["status"]))
+                port.drive_state = state_from_statusword(int(status))
                 self.watched_states[port.leg] = port.drive_state
             return None
         if port.fed_cycle == k:
             return None
         port.fed_cycle = k
-        port.drive_state = state_from_statusword(int(fb.values["status"]))
-        self.watched_states[port.leg] = port.drive_state
-        m = Measurement(float(fb.values["position_m"]), float(fb.values["velocity_m_s"]))
-        port.measurement = m
-        if self.phase in (Phase.ACTIVE, Phase.STOPPING):
-            self._apply(self.monitor.feedback(k, port.leg, m.q_m, m.q_dot_m_s))
-            if self.phase is Phase.ACTIVE and port.drive_state is not State.OPERATION_ENABLED:
-                label = port.drive_state.label if port.drive_state else "undefined"
+        state = port.drive_state = state_from_statusword(int(status))
+        self.watched_states[port.leg] = state
+        m = port.measurement = Measurement(float(q_m), float(q_dot_m_s))
+        phase = self.lifecycle.phase
+        if phase is Phase.ACTIVE or phase is Phase.STOPPING:
+            trip = self.monitor.feedback(k, port.leg, m.q_m, m.q_dot_m_s)
+            if trip is not None:
+                self._apply(trip)
+            if self.lifecycle.phase is Phase.ACTIVE and state is not State.OPERATION_ENABLED:
+                label = state.label if state else "undefined"
                 self._drive_trip(port, f"drive left operation enabled: now {label}")
-        elif self.phase is Phase.INACTIVE and port.drive_state in _FAULTED:
-            self._drive_trip(port, f"drive in {port.drive_state.label} during the enable")
+        elif phase is Phase.INACTIVE and state is not None and state in _FAULTED:
+            self._drive_trip(port, f"drive in {state.label} during the enable")
         return m
 
     def _runs_law(self) -> bool:
@@ -701,12 +804,13 @@ class ControllerNode:
         )
 
     def _desired(self, port: LegPort, cycle: int) -> Desired | None:
-        if self.phase is Phase.STOPPING and self.ramp is not None:
+        lifecycle = self.lifecycle
+        if lifecycle.phase is Phase.STOPPING and self.ramp is not None:
             return self.ramp.desired(port.leg, cycle)
-        step = self.step_of(cycle)
-        if step is None or not 0 <= step < len(port.desired):
+        active = lifecycle.active_cycle  # step_of(cycle)
+        if active is None or not 0 <= cycle - active < len(port.desired):
             return None
-        return port.desired[step]
+        return port.desired[cycle - active]
 
     def _desired_row(self, cycle: int) -> tuple[Desired, ...] | None:
         if self.phase is Phase.STOPPING and self.ramp is not None:
@@ -717,20 +821,28 @@ class ControllerNode:
             return None
         return self.desired_rows[step]
 
-    def _on_feedback(self, port: LegPort, fb: Decoded) -> None:
+    def _on_feedback(self, port: LegPort, values: tuple[Any, ...]) -> None:
+        """A unit's own FEEDBACK frame: (alive counter, status, position, velocity)."""
         if port.prepared_cycle == self.cycle:
             port.stats.feedback_missing += 1  # a second frame for this cycle: not used
             return
-        m = self._accept_feedback(port, fb)
+        counter, status, q_m, q_dot_m_s = values
+        m = self._accept_feedback(port, counter, status, q_m, q_dot_m_s)
         if m is None:
             port.stats.feedback_missing += 1
             return
-        self._dispatch(port, m)
+        if self.lifecycle.phase is Phase.ACTIVE:  # the common case of _dispatch()
+            self._prepare_and_send(port, m)
+        else:
+            self._dispatch(port, m)
 
     def _dispatch(self, port: LegPort, m: Measurement) -> None:
-        if self.phase is Phase.INACTIVE:
+        phase = self.lifecycle.phase
+        if phase is Phase.INACTIVE:
             self._try_enable()
-        elif self._runs_law():
+        elif phase is Phase.ACTIVE or (
+            phase is Phase.STOPPING and self.stop_phase in ("ramp", "hold")
+        ):  # _runs_law()
             self._prepare_and_send(port, m)
         else:
             self._send_passive(port)
@@ -743,7 +855,14 @@ class ControllerNode:
             if port.prepared_cycle == k:
                 port.stats.feedback_missing += 1
                 return
-            m = self._accept_feedback(port, fb)
+            values = fb.values
+            m = self._accept_feedback(
+                port,
+                int(values[COUNTER_SIGNAL]),
+                int(values["status"]),
+                values["position_m"],
+                values["velocity_m_s"],
+            )
             if m is None:
                 port.stats.feedback_missing += 1
                 return
@@ -850,7 +969,7 @@ class ControllerNode:
             port.done_cycle = k
             port.stats.cycles_held += 1
             if self.sync_master:
-                self._commands_seen.setdefault(k, set()).add(port.leg)
+                self._command_seen(k, port.leg)
             return
         port.prepared_cycle = k
         port.done_cycle = k
@@ -871,7 +990,7 @@ class ControllerNode:
             )
         self._send(msg)
         if self.sync_master:
-            self._commands_seen.setdefault(k, set()).add(port.leg)
+            self._command_seen(k, port.leg)
 
     def _law_failed(self, port: LegPort, exc: Exception) -> None:
         """The control law raised (non-finite input/output, a state error): not swallowed --
@@ -882,7 +1001,16 @@ class ControllerNode:
 
     def _prepare_and_send(self, port: LegPort, measurement: Measurement) -> None:
         k = self.cycle
-        desired = self._desired(port, k)
+        lifecycle = self.lifecycle
+        desired: Desired | None
+        if lifecycle.phase is Phase.STOPPING and self.ramp is not None:
+            desired = self.ramp.desired(port.leg, k)
+        else:  # _desired(), inline
+            active = lifecycle.active_cycle
+            rows = port.desired
+            desired = (
+                rows[k - active] if active is not None and 0 <= k - active < len(rows) else None
+            )
         if desired is None:
             self._send_passive(port)
             return
@@ -893,8 +1021,13 @@ class ControllerNode:
             self._law_failed(port, exc)
             return
         port.prepared_cycle = k
-        c_dq = self._clip(ex.c_dq, self._c_dq_max, port, "exchange")
-        c_dq_rate = self._clip(ex.c_dq_dot, self._c_dq_rate_max, port, "exchange")
+        c_dq, c_dq_rate = ex
+        limit = self._c_dq_max
+        if not -limit <= c_dq <= limit:  # _clip(), the common case inline
+            c_dq = self._clip(c_dq, limit, port, "exchange")
+        limit = self._c_dq_rate_max
+        if not -limit <= c_dq_rate <= limit:
+            c_dq_rate = self._clip(c_dq_rate, limit, port, "exchange")
         if self.fd:
             prev, ok_p = port.neighbour(port.prev_leg, k - 1)
             nxt, ok_n = port.neighbour(port.next_leg, k - 1)
@@ -903,24 +1036,16 @@ class ControllerNode:
             force = self._finish(port, prev, nxt, measurement, desired)
             if force is None:
                 return
+            # UNIT_<leg>: counter, mode, controlword, force_n, c_dq, c_dq_rate
             self._send(
-                self.protocol.encode_unit_frame(
-                    port.leg,
-                    force_n=force,
-                    controlword=CONTROLWORD_ENABLE_OPERATION,
-                    mode=MODE_CST,
-                    c_dq=c_dq,
-                    c_dq_rate=c_dq_rate,
-                    counter=k % 16,
+                self._framers[port.leg](
+                    k % 16, MODE_CST, CONTROLWORD_ENABLE_OPERATION, force, c_dq, c_dq_rate
                 )
             )
             self._command_sent(port, force)
         else:
-            self._send(
-                self.protocol.encode_exchange(
-                    port.leg, c_dq=c_dq, c_dq_rate=c_dq_rate, counter=k % 16
-                )
-            )
+            # EXCHANGE_<leg>: counter, c_dq, c_dq_rate
+            self._send(self._exchange_framers[port.leg](k % 16, c_dq, c_dq_rate))
             port.pending_desired = desired
             self._try_finish(port)
 
@@ -939,15 +1064,8 @@ class ControllerNode:
         force = self._finish(port, prev, nxt, port.measurement, port.pending_desired)
         if force is None:
             return
-        self._send(
-            self.protocol.encode_command(
-                port.leg,
-                force_n=force,
-                controlword=CONTROLWORD_ENABLE_OPERATION,
-                mode=MODE_CST,
-                counter=k % 16,
-            )
-        )
+        # COMMAND_<leg>: counter, mode, controlword, force_n
+        self._send(self._framers[port.leg](k % 16, MODE_CST, CONTROLWORD_ENABLE_OPERATION, force))
         self._command_sent(port, force)
 
     def _finish(
@@ -974,24 +1092,35 @@ class ControllerNode:
         ):
             self._apply(monitor.command(k, port.leg, force, measurement.q_m, desired.q_m))
         if k % self._gain_every == 0:
-            self._apply(monitor.gains(k, port.leg, port.unit.state()))
-        clipped = self._clip(force, self.force_limit_n, port, "force")
+            self._apply(monitor.gains(k, port.leg, port.unit.adaptive_gains()))
+        limit = self.force_limit_n
+        clipped = force if -limit <= force <= limit else self._clip(force, limit, port, "force")
         if port.drive_state is not State.OPERATION_ENABLED:
             port.stats.force_withheld += 1
             return 0.0  # never a force to a drive that is not operation enabled
         return clipped
 
+    def _command_seen(self, cycle: int, leg: int) -> None:
+        """Master: leg ``leg``'s command of ``cycle`` is out (cycle_complete() counts them)."""
+        seen = self._commands_seen.get(cycle)
+        if seen is None:
+            seen = self._commands_seen[cycle] = set()
+        seen.add(leg)
+
     def _command_sent(self, port: LegPort, force: float) -> None:
-        if self.sync_master:
-            self._commands_seen.setdefault(self.cycle, set()).add(port.leg)
-        step = self.step_of(self.cycle)
-        if (
-            self.on_command is not None
-            and self.phase is Phase.ACTIVE
-            and step is not None
-            and 0 <= step < self.steps
-        ):
-            self.on_command(step, port.leg, force, port.unit)
+        if self.sync_master:  # _command_seen(), inline
+            seen = self._commands_seen.get(self.cycle)
+            if seen is None:
+                seen = self._commands_seen[self.cycle] = set()
+            seen.add(port.leg)
+        if self.on_command is None:
+            return
+        lifecycle = self.lifecycle
+        active = lifecycle.active_cycle  # step_of(cycle)
+        if active is not None and lifecycle.phase is Phase.ACTIVE:
+            step = self.cycle - active
+            if 0 <= step < self.steps:
+                self.on_command(step, port.leg, force, port.unit)
 
     @staticmethod
     def _clip(value: float, limit: float, port: LegPort, what: str) -> float:
@@ -1019,6 +1148,8 @@ class ControllerNode:
                     port.stats.feedback_missing += 1
             return
         for port in self.ports.values():
+            if self.fd and port.prepared_cycle == k:
+                continue  # the common case: nothing below applies to this port
             if (
                 port.prepared_cycle != k
                 and port.desired_all is not None

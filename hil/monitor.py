@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Set
 from dataclasses import dataclass
 from typing import Any
 
@@ -162,8 +162,14 @@ class Monitor:
         self._saturated = dict.fromkeys(legs, 0)
         self.saturated_legs: set[int] = set()  # legs at the force limit in the last command
         self.tracking_limit_m: float = c["tracking"]["limit_m"]
+        # thresholds of the per-frame checks, read once (the validated config is not changed)
+        self._velocity_limit: float = c["velocity"]["limit_m_s"]
+        self._sensor_tolerance_m: float = c["sensor"]["tolerance_m"]
+        self._sensor_cycles: int = c["sensor"]["cycles"]
         self._inconsistent = dict.fromkeys(legs, 0)
-        self._last: dict[int, tuple[int, float, float]] = {}
+        # per leg the last valid feedback: [cycle, q_m, v_m_s], updated in place (cycle None:
+        # none in the previous cycle)
+        self._last: dict[int, list[Any]] = {leg: [None, 0.0, 0.0] for leg in legs}
         self._windows = {
             name: _Window(c[name]["count"], c[name]["window_cycles"])
             for name in ("counter_jump", "stale", "crc_failure", "sync_overrun")
@@ -186,25 +192,28 @@ class Monitor:
             trip = self._trip(
                 "stroke", cycle, leg, f"length {q_m:.6f} m outside [{lo:.4f}, {hi:.4f}] m"
             )
-        limit = self.config["velocity"]["limit_m_s"]
+        limit = self._velocity_limit
         if trip is None and abs(v_m_s) > limit:
             trip = self._trip("velocity", cycle, leg, f"speed {v_m_s:+.5f} m/s beyond {limit} m/s")
         last = self._last.get(leg)
-        self._last[leg] = (cycle, q_m, v_m_s)
-        if last is not None and last[0] == cycle - 1:
-            dq = q_m - last[1]
-            expected = 0.5 * (last[2] + v_m_s) * self.period_s
-            cfg = self.config["sensor"]
-            if abs(dq - expected) > cfg["tolerance_m"]:
+        if last is None:
+            last = self._last[leg] = [None, 0.0, 0.0]
+        last_cycle, last_q_m, last_v_m_s = last
+        last[0], last[1], last[2] = cycle, q_m, v_m_s
+        if last_cycle is not None and last_cycle == cycle - 1:
+            dq = q_m - last_q_m
+            expected = 0.5 * (last_v_m_s + v_m_s) * self.period_s
+            tolerance = self._sensor_tolerance_m
+            if abs(dq - expected) > tolerance:
                 self._inconsistent[leg] += 1
-                if self._inconsistent[leg] >= cfg["cycles"] and trip is None:
+                if self._inconsistent[leg] >= self._sensor_cycles and trip is None:
                     trip = self._trip(
                         "sensor",
                         cycle,
                         leg,
                         f"position moved {dq * 1e3:+.4f} mm while the velocity says "
                         f"{expected * 1e3:+.4f} mm, {self._inconsistent[leg]} cycles in a row "
-                        f"(tolerance {cfg['tolerance_m'] * 1e3:g} mm): stuck or noisy sensor",
+                        f"(tolerance {tolerance * 1e3:g} mm): stuck or noisy sensor",
                     )
             else:
                 self._inconsistent[leg] = 0
@@ -275,7 +284,7 @@ class Monitor:
 
     # --- per cycle --------------------------------------------------------------------------
     def end_of_cycle(
-        self, cycle: int, fed: set[int], late: set[int], events: Mapping[str, int]
+        self, cycle: int, fed: Set[int], late: Set[int], events: Mapping[str, int]
     ) -> list[Trip]:
         """After the cycle's traffic: legs without valid feedback (``fed`` had one, ``late``
         got one of an older cycle) and the cycle's new decoder events per check name
@@ -286,7 +295,9 @@ class Monitor:
             if leg in fed:
                 continue
             self._missing[leg] += 1
-            self._last.pop(leg, None)
+            last = self._last.get(leg)
+            if last is not None:
+                last[0] = None  # no feedback in this cycle: no sensor check against it
             if self._missing[leg] >= n:
                 how = "late" if leg in late else "missing"
                 trips.append(

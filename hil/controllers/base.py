@@ -270,6 +270,12 @@ class LegUnit(ABC):
         """Named internal values for logging (a fresh dict; mutating it changes nothing)."""
         return {"t_s": self._t_last_s, **self._state()}
 
+    def adaptive_gains(self) -> Mapping[str, float]:
+        """The adaptive gains the monitor bounds (``K_r_hat``, ``D_M_hat``, ``D_C_hat``,
+        ``D_G_hat`` of eq. (22), those the unit has), with the values :meth:`state` gives.
+        Default: :meth:`state` itself; a unit overrides it to skip building the whole dict."""
+        return self.state()
+
     @abstractmethod
     def _prepare(
         self,

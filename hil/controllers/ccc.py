@@ -111,6 +111,10 @@ class CccUnit(FafsUnit):
     __slots__ = ()
     controller_name = NAME
 
+    def adaptive_gains(self) -> dict[str, float]:
+        """None: the gains of (16)-(17) are fixed (:meth:`state` has no estimate either)."""
+        return {}
+
     def _state(self) -> dict[str, float]:
         state = super()._state()
         for key in ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat"):  # fixed here: not estimates

@@ -135,10 +135,12 @@ class FafsUnit(LegUnit):
         "_eps",
         "_eps_prev",
         "_integral",
+        "_normalized",
         "_q_dot",
         "_qd_ddot",
         "_qd_dot",
         "_r",
+        "_sat",
         "_tau",
         "_u",
         "_u_dot",
@@ -149,6 +151,8 @@ class FafsUnit(LegUnit):
     def __init__(self, config: FafsConfig, leg_index: int, leg_count: int, period_s: float) -> None:
         super().__init__(leg_index, leg_count, period_s)
         self._cfg = dataclasses.replace(config)  # own copy: nothing shared between units
+        self._normalized = config.coupling == "normalized"
+        self._sat = config.sign_mode == "sat"
         # Initial state: integral of (10) zero, estimates at their Table 1 initial values.
         self._integral = 0.0
         self._K_r = config.K_r_0
@@ -173,7 +177,7 @@ class FafsUnit(LegUnit):
     ) -> Exchange:
         dq = qd_m - q_m  # (5)
         dq_dot = qd_dot_m_s - q_dot_m_s
-        if self._cfg.coupling == "normalized":
+        if self._normalized:
             # c = q0 / q^d, so c q^d = q0 for every leg: (7) holds exactly.
             inv_qd = 1.0 / qd_m
             c = self._cfg.q0_m * inv_qd  # type: ignore[operator]
@@ -221,7 +225,7 @@ class FafsUnit(LegUnit):
         s = inv_c * r  # c^-1 r (m/s)
         abs_a, abs_b, abs_s = abs(a), abs(b), abs(s)
         K_N = self._D_M * abs_a + self._D_C * abs_b + self._D_G  # (19)
-        if cfg.sign_mode == "sat":
+        if self._sat:
             sgn = s / cfg.boundary_layer_m_s  # boundary layer (deviation, see module doc)
             sgn = 1.0 if sgn > 1.0 else -1.0 if sgn < -1.0 else sgn
         else:
@@ -240,6 +244,15 @@ class FafsUnit(LegUnit):
         self._eps, self._eps_prev, self._e, self._e_dot = eps, eps_prev, e, e_dot
         self._u, self._u_dot, self._r, self._K_N, self._tau = u, u_dot, r, K_N, tau
         return tau
+
+    def adaptive_gains(self) -> dict[str, float]:
+        """The estimates of (22), as :meth:`state` gives them (for the monitor's bounds)."""
+        return {
+            "K_r_hat": self._K_r,
+            "D_M_hat": self._D_M,
+            "D_C_hat": self._D_C,
+            "D_G_hat": self._D_G,
+        }
 
     def _state(self) -> dict[str, float]:
         """This cycle's signals; the estimates and integral already advanced for the next one."""

@@ -27,7 +27,7 @@ from __future__ import annotations
 import enum
 import functools
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -41,9 +41,12 @@ from hil.protocol.e2e import MAX_LOST, STALE_WINDOW, CounterVerdict, check_count
 from hil.protocol.fastpath import (
     CrcFunction,
     Packer,
+    Receiver,
     Unpacker,
     compile_crc,
+    compile_framer,
     compile_packer,
+    compile_receiver,
     compile_unpacker,
 )
 from hil.protocol.layout import COUNTER_SIGNAL, MessageLayout, Number, message_layout
@@ -142,7 +145,7 @@ class Rejected:
 class MessageCodec:
     """One message's layout and its compiled fast functions."""
 
-    __slots__ = ("crc", "crc_index", "layout", "packer", "unpacker")
+    __slots__ = ("_receivers", "crc", "crc_index", "layout", "packer", "unpacker")
 
     def __init__(self, layout: MessageLayout) -> None:
         self.layout = layout
@@ -150,6 +153,14 @@ class MessageCodec:
         self.unpacker: Unpacker = compile_unpacker(layout)
         self.crc: CrcFunction | None = compile_crc(layout) if layout.is_e2e else None
         self.crc_index = layout.crc_index or 0
+        self._receivers: dict[tuple[str, ...], Callable[[Decoder], Receiver]] = {}
+
+    def receiver_factory(self, order: tuple[str, ...]) -> Callable[[Decoder], Receiver]:
+        """The compiled hot-path receiver of this message for the signals ``order`` (cached)."""
+        make = self._receivers.get(order)
+        if make is None:
+            make = self._receivers[order] = compile_receiver(self.layout, order)
+        return make
 
     def frame(self, *values: Number) -> can.Message:
         """``can.Message`` from values in ``layout.signal_names`` order (CRC computed)."""
@@ -259,6 +270,13 @@ class Protocol:
         self._typed[pattern, leg] = entry
         return entry
 
+    def framer(self, pattern: str, leg: int | None) -> Callable[..., can.Message]:
+        """The typed encoder of ``pattern`` for ``leg`` as one compiled call: the values in the
+        order of the ``encode_*`` method's keywords (counter first, as :data:`_TYPED_ARGS`),
+        the ``can.Message`` out -- the same frame as that method gives (for the hot path)."""
+        codec, _ = self._typed_packer(pattern, leg)
+        return compile_framer(codec.layout, _TYPED_ARGS[pattern], can.Message)
+
     # --- encoding ----------------------------------------------------------------------------
     def encode(self, name: str, values: Mapping[str, Number]) -> can.Message:
         """Generic encoder: ``values`` holds every signal except ``crc`` (incl. the counter)."""
@@ -365,8 +383,12 @@ def _default_protocol() -> Protocol:
 class Decoder:
     """Receiver side of one node: checks and decodes frames, keeps alive-counter state per id.
 
-    ``rejections`` counts rejected frames per :class:`Reason`; ``accepted`` counts accepted
-    ones; ``jumps_accepted`` the accepted counter jumps and ``lost_frames`` the frames they lost.
+    ``rejections`` counts rejected frames per :class:`Reason` (``rejected`` is their total);
+    ``accepted`` counts accepted ones; ``jumps_accepted`` the accepted counter jumps and
+    ``lost_frames`` the frames they lost.
+
+    :meth:`receiver` gives a message's hot path: the common good frame decoded straight into a
+    tuple, every other frame left to :meth:`decode`.
     """
 
     def __init__(self, protocol: Protocol) -> None:
@@ -375,8 +397,17 @@ class Decoder:
         self.accepted = 0
         self.jumps_accepted = 0
         self.lost_frames = 0
+        self.rejected = 0
         self._last: dict[int, int] = {}
         self._by_id = protocol._by_id
+
+    def receiver(self, name: str, order: tuple[str, ...]) -> Receiver:
+        """``receive(msg) -> values | None`` for the E2E message ``name``: the values of the
+        signals ``order`` (``alive_counter`` among them) of a frame that passes every check of
+        :meth:`decode` with the alive counter the last + 1 -- counted and recorded as
+        :meth:`decode` would. Any other frame gives ``None`` and changes nothing: pass it to
+        :meth:`decode` for the verdict (rejection reason, counter jump, first frame)."""
+        return self.protocol.codec(name).receiver_factory(order)(self)
 
     def reset(self, frame_id: int | None = None) -> None:
         """Forget the last alive counter of one identifier (or of all): the next frame is
@@ -388,6 +419,7 @@ class Decoder:
 
     def _reject(self, msg: can.Message, reason: Reason, name: str | None, detail: str) -> Rejected:
         self.rejections[reason] += 1
+        self.rejected += 1
         return Rejected(reason, msg.arbitration_id, name, detail, msg.timestamp)
 
     def _out_of_range(
