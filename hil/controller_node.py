@@ -88,6 +88,11 @@ NMT_STOP = 0x02
 NMT_OPERATIONAL = 0x05
 
 CONTROLWORD_ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
+# Enum members as module constants for the hot path: on CPython 3.11 reading ``Phase.ACTIVE``
+# (a class attribute through EnumType) costs about 0.1 us, a module constant a tenth of it, and
+# the node tests the phase and the drive state several times per frame.
+_INACTIVE, _ACTIVE, _STOPPING, _FAULT = Phase.INACTIVE, Phase.ACTIVE, Phase.STOPPING, Phase.FAULT
+_OPERATION_ENABLED = State.OPERATION_ENABLED
 _BRAKED = frozenset({State.SWITCH_ON_DISABLED, State.FAULT, State.NOT_READY_TO_SWITCH_ON})
 _FAULTED = frozenset({State.FAULT, State.FAULT_REACTION_ACTIVE})
 
@@ -347,8 +352,14 @@ class ControllerNode:
             self._add_hot(fid, ex_order, self._on_exchange, entry)
         # typed encoders of the law's frames, one compiled call each (the same bytes as
         # encode_unit_frame / encode_command / encode_exchange)
-        self._framers = {
-            leg: protocol.framer(UNIT if fd else COMMAND, leg) for leg in self.ports
+        self._framers = {  # (counter, force_n[, c_dq, c_dq_rate]): mode and controlword fixed
+            leg: protocol.framer(
+                UNIT if fd else COMMAND,
+                leg,
+                mode=MODE_CST,
+                controlword=CONTROLWORD_ENABLE_OPERATION,
+            )
+            for leg in self.ports
         }
         self._exchange_framers = (
             {} if fd else {leg: protocol.framer(EXCHANGE, leg) for leg in self.ports}
@@ -572,9 +583,9 @@ class ControllerNode:
         previous = self.watched_states.get(leg)
         self.watched_states[leg] = state
         if (
-            self.phase is Phase.ACTIVE
-            and previous is State.OPERATION_ENABLED
-            and state is not State.OPERATION_ENABLED
+            self.phase is _ACTIVE
+            and previous is _OPERATION_ENABLED
+            and state is not _OPERATION_ENABLED
         ):
             label = state.label if state else "undefined"
             self._apply(
@@ -631,17 +642,20 @@ class ControllerNode:
             events = {k: v - self._events_seen.get(k, 0) for k, v in counts.items()}
             self._events_seen = counts
         phase = self.lifecycle.phase
-        if phase is Phase.FAULT or self.finished:
+        if phase is _FAULT or self.finished:
             return
-        ports = self.ports.values()
-        if phase is Phase.INACTIVE:
-            fed: Set[int] = self._legs  # before activation the enable timeout supervises feedback
-        elif all(p.fed_cycle == cycle for p in ports):
-            fed = self._legs
-        else:
+        all_fed, any_late = True, False  # the common case: no set built
+        for p in self.ports.values():
+            if p.fed_cycle != cycle:
+                all_fed = False
+            if p.late_cycle == cycle:
+                any_late = True
+        fed: Set[int] = self._legs
+        if not all_fed and phase is not _INACTIVE:
+            # (before activation the enable timeout supervises feedback: every leg is fed)
             fed = {leg for leg, p in self.ports.items() if p.fed_cycle == cycle}
         late: Set[int] = _NO_LEGS
-        if any(p.late_cycle == cycle for p in ports):
+        if any_late:
             late = {leg for leg, p in self.ports.items() if p.late_cycle == cycle}
         for trip in self.monitor.end_of_cycle(cycle, fed, late, events):
             self._apply(trip)
@@ -649,16 +663,16 @@ class ControllerNode:
     def _advance_phase(self, cycle: int) -> None:
         """At SYNC ``cycle``: end of the trajectory, progress of a stop, enable timeout."""
         phase = self.phase
-        if phase is Phase.INACTIVE and not self.finished:
+        if phase is _INACTIVE and not self.finished:
             waiting = [
                 f"leg {leg} {p.drive_state.label if p.drive_state else 'no feedback'}"
                 for leg, p in self.ports.items()
-                if p.drive_state is not State.OPERATION_ENABLED
+                if p.drive_state is not _OPERATION_ENABLED
             ]
             trip = self.monitor.enable_timeout(cycle, ", ".join(waiting))
             if trip is not None:
                 self._apply(trip)
-        elif phase is Phase.ACTIVE:
+        elif phase is _ACTIVE:
             step = self.step_of(cycle)
             if step is not None and step >= self.steps:
                 if self.stop_at_end:
@@ -667,7 +681,7 @@ class ControllerNode:
                     self.lifecycle.go(Phase.STOPPING, cycle, "end of run (no stop)")
                     self.lifecycle.go(Phase.INACTIVE, cycle, "end of run")
                     self.finished = True
-        elif phase is Phase.STOPPING:
+        elif phase is _STOPPING:
             self._progress_stop(cycle)
 
     def _progress_stop(self, cycle: int) -> None:
@@ -733,7 +747,7 @@ class ControllerNode:
             m = own.measurement if own is not None else observed.get(leg)
             if m is not None:
                 state[leg] = (m.q_m, m.q_dot_m_s)
-                if target is Phase.FAULT and own is not None:
+                if target is _FAULT and own is not None:
                     fastest = max(fastest, abs(m.q_dot_m_s))
             elif row:
                 state[leg] = (row[leg - 1].q_m, row[leg - 1].q_dot_m_s)
@@ -747,15 +761,15 @@ class ControllerNode:
             return
         phase = self.phase
         k = max(self.cycle, 0)
-        if phase is Phase.INACTIVE:
+        if phase is _INACTIVE:
             # nothing moves yet (every drive braked or just enabled with force 0): disable
             self.stop_reason = str(trip)
             self.lifecycle.go(Phase.STOPPING, k, str(trip))
             self._stop_target = Phase.FAULT
             self._enter("disable", k)
-        elif phase is Phase.ACTIVE:
+        elif phase is _ACTIVE:
             self._begin_stop(str(trip), Phase.FAULT, k, ramp=trip.reaction == "safe_stop")
-        elif phase is Phase.STOPPING:
+        elif phase is _STOPPING:
             # a trip during the ramp means the controlled stop is not working: quick stop
             self._stop_target = Phase.FAULT
             if self.stop_phase in ("ramp", "hold"):
@@ -787,25 +801,25 @@ class ControllerNode:
         self.watched_states[port.leg] = state
         m = port.measurement = Measurement(float(q_m), float(q_dot_m_s))
         phase = self.lifecycle.phase
-        if phase is Phase.ACTIVE or phase is Phase.STOPPING:
+        if phase is _ACTIVE or phase is _STOPPING:
             trip = self.monitor.feedback(k, port.leg, m.q_m, m.q_dot_m_s)
             if trip is not None:
                 self._apply(trip)
-            if self.lifecycle.phase is Phase.ACTIVE and state is not State.OPERATION_ENABLED:
+            if self.lifecycle.phase is _ACTIVE and state is not _OPERATION_ENABLED:
                 label = state.label if state else "undefined"
                 self._drive_trip(port, f"drive left operation enabled: now {label}")
-        elif phase is Phase.INACTIVE and state is not None and state in _FAULTED:
+        elif phase is _INACTIVE and state is not None and state in _FAULTED:
             self._drive_trip(port, f"drive in {state.label} during the enable")
         return m
 
     def _runs_law(self) -> bool:
-        return self.phase is Phase.ACTIVE or (
-            self.phase is Phase.STOPPING and self.stop_phase in ("ramp", "hold")
+        return self.phase is _ACTIVE or (
+            self.phase is _STOPPING and self.stop_phase in ("ramp", "hold")
         )
 
     def _desired(self, port: LegPort, cycle: int) -> Desired | None:
         lifecycle = self.lifecycle
-        if lifecycle.phase is Phase.STOPPING and self.ramp is not None:
+        if lifecycle.phase is _STOPPING and self.ramp is not None:
             return self.ramp.desired(port.leg, cycle)
         active = lifecycle.active_cycle  # step_of(cycle)
         if active is None or not 0 <= cycle - active < len(port.desired):
@@ -813,7 +827,7 @@ class ControllerNode:
         return port.desired[cycle - active]
 
     def _desired_row(self, cycle: int) -> tuple[Desired, ...] | None:
-        if self.phase is Phase.STOPPING and self.ramp is not None:
+        if self.phase is _STOPPING and self.ramp is not None:
             ramp = self.ramp
             return tuple(ramp.desired(leg, cycle) for leg in range(1, self.leg_count + 1))
         step = self.step_of(cycle)
@@ -831,17 +845,17 @@ class ControllerNode:
         if m is None:
             port.stats.feedback_missing += 1
             return
-        if self.lifecycle.phase is Phase.ACTIVE:  # the common case of _dispatch()
+        if self.lifecycle.phase is _ACTIVE:  # the common case of _dispatch()
             self._prepare_and_send(port, m)
         else:
             self._dispatch(port, m)
 
     def _dispatch(self, port: LegPort, m: Measurement) -> None:
         phase = self.lifecycle.phase
-        if phase is Phase.INACTIVE:
+        if phase is _INACTIVE:
             self._try_enable()
-        elif phase is Phase.ACTIVE or (
-            phase is Phase.STOPPING and self.stop_phase in ("ramp", "hold")
+        elif phase is _ACTIVE or (
+            phase is _STOPPING and self.stop_phase in ("ramp", "hold")
         ):  # _runs_law()
             self._prepare_and_send(port, m)
         else:
@@ -913,7 +927,7 @@ class ControllerNode:
                         self._send_passive(port)
             return
         states = [p.drive_state for p in self.ports.values()]
-        if all(s is State.OPERATION_ENABLED for s in states):
+        if all(s is _OPERATION_ENABLED for s in states):
             self.lifecycle.go(Phase.ACTIVE, k, "every drive operation enabled")
             for port in self.ports.values():
                 if port.prepared_cycle == k or port.measurement is None:
@@ -944,7 +958,7 @@ class ControllerNode:
         return CONTROLWORD[command]
 
     def _passive_controlword(self, port: LegPort) -> int:
-        if self.phase is Phase.INACTIVE and not self.finished and self.stop_phase is None:
+        if self.phase is _INACTIVE and not self.finished and self.stop_phase is None:
             return self._handshake_controlword(port)
         if self.stop_phase == "quick_stop":
             return CONTROLWORD[Command.QUICK_STOP]
@@ -1003,7 +1017,7 @@ class ControllerNode:
         k = self.cycle
         lifecycle = self.lifecycle
         desired: Desired | None
-        if lifecycle.phase is Phase.STOPPING and self.ramp is not None:
+        if lifecycle.phase is _STOPPING and self.ramp is not None:
             desired = self.ramp.desired(port.leg, k)
         else:  # _desired(), inline
             active = lifecycle.active_cycle
@@ -1036,12 +1050,8 @@ class ControllerNode:
             force = self._finish(port, prev, nxt, measurement, desired)
             if force is None:
                 return
-            # UNIT_<leg>: counter, mode, controlword, force_n, c_dq, c_dq_rate
-            self._send(
-                self._framers[port.leg](
-                    k % 16, MODE_CST, CONTROLWORD_ENABLE_OPERATION, force, c_dq, c_dq_rate
-                )
-            )
+            # UNIT_<leg>, mode CST, enable operation: counter, force_n, c_dq, c_dq_rate
+            self._send(self._framers[port.leg](k % 16, force, c_dq, c_dq_rate))
             self._command_sent(port, force)
         else:
             # EXCHANGE_<leg>: counter, c_dq, c_dq_rate
@@ -1064,8 +1074,8 @@ class ControllerNode:
         force = self._finish(port, prev, nxt, port.measurement, port.pending_desired)
         if force is None:
             return
-        # COMMAND_<leg>: counter, mode, controlword, force_n
-        self._send(self._framers[port.leg](k % 16, MODE_CST, CONTROLWORD_ENABLE_OPERATION, force))
+        # COMMAND_<leg>, mode CST, enable operation: counter, force_n
+        self._send(self._framers[port.leg](k % 16, force))
         self._command_sent(port, force)
 
     def _finish(
@@ -1095,7 +1105,7 @@ class ControllerNode:
             self._apply(monitor.gains(k, port.leg, port.unit.adaptive_gains()))
         limit = self.force_limit_n
         clipped = force if -limit <= force <= limit else self._clip(force, limit, port, "force")
-        if port.drive_state is not State.OPERATION_ENABLED:
+        if port.drive_state is not _OPERATION_ENABLED:
             port.stats.force_withheld += 1
             return 0.0  # never a force to a drive that is not operation enabled
         return clipped
@@ -1117,7 +1127,7 @@ class ControllerNode:
             return
         lifecycle = self.lifecycle
         active = lifecycle.active_cycle  # step_of(cycle)
-        if active is not None and lifecycle.phase is Phase.ACTIVE:
+        if active is not None and lifecycle.phase is _ACTIVE:
             step = self.cycle - active
             if 0 <= step < self.steps:
                 self.on_command(step, port.leg, force, port.unit)
@@ -1140,7 +1150,7 @@ class ControllerNode:
         k = self.cycle
         if k < 0:
             return
-        if self.phase is Phase.INACTIVE or not self._runs_law():
+        if self.phase is _INACTIVE or not self._runs_law():
             for port in self.ports.values():
                 if port.fed_cycle == k and port.done_cycle != k:
                     self._send_passive(port)

@@ -187,9 +187,16 @@ class FafsUnit(LegUnit):
             c, c_dot, c_ddot = 1.0, 0.0, 0.0
         c_dq = c * dq
         c_dq_dot = c_dot * dq + c * dq_dot
-        self._c, self._c_dot, self._c_ddot = c, c_dot, c_ddot
-        self._dq, self._dq_dot, self._c_dq, self._c_dq_dot = dq, dq_dot, c_dq, c_dq_dot
-        self._q_dot, self._qd_dot, self._qd_ddot = q_dot_m_s, qd_dot_m_s, qd_ddot_m_s2
+        self._c = c
+        self._c_dot = c_dot
+        self._c_ddot = c_ddot
+        self._dq = dq
+        self._dq_dot = dq_dot
+        self._c_dq = c_dq
+        self._c_dq_dot = c_dq_dot
+        self._q_dot = q_dot_m_s
+        self._qd_dot = qd_dot_m_s
+        self._qd_ddot = qd_ddot_m_s2
         return Exchange(c_dq, c_dq_dot)
 
     def _update(
@@ -241,8 +248,15 @@ class FafsUnit(LegUnit):
         self._D_C += dt * cfg.d_C * abs_s * abs_b
         self._D_G += dt * cfg.d_G * abs_s
 
-        self._eps, self._eps_prev, self._e, self._e_dot = eps, eps_prev, e, e_dot
-        self._u, self._u_dot, self._r, self._K_N, self._tau = u, u_dot, r, K_N, tau
+        self._eps = eps  # (one store each: no tuple packed and unpacked per cycle)
+        self._eps_prev = eps_prev
+        self._e = e
+        self._e_dot = e_dot
+        self._u = u
+        self._u_dot = u_dot
+        self._r = r
+        self._K_N = K_N
+        self._tau = tau
         return tau
 
     def adaptive_gains(self) -> dict[str, float]:

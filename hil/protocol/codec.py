@@ -270,12 +270,15 @@ class Protocol:
         self._typed[pattern, leg] = entry
         return entry
 
-    def framer(self, pattern: str, leg: int | None) -> Callable[..., can.Message]:
+    def framer(
+        self, pattern: str, leg: int | None, **fixed: Number
+    ) -> Callable[..., can.Message]:
         """The typed encoder of ``pattern`` for ``leg`` as one compiled call: the values in the
-        order of the ``encode_*`` method's keywords (counter first, as :data:`_TYPED_ARGS`),
-        the ``can.Message`` out -- the same frame as that method gives (for the hot path)."""
+        order of :data:`_TYPED_ARGS` (counter first) less the signals given constant values in
+        ``fixed`` (range-checked now), the ``can.Message`` out -- the same frame as the
+        ``encode_*`` method gives with those values (for the hot path)."""
         codec, _ = self._typed_packer(pattern, leg)
-        return compile_framer(codec.layout, _TYPED_ARGS[pattern], can.Message)
+        return compile_framer(codec.layout, _TYPED_ARGS[pattern], can.Message, fixed)
 
     # --- encoding ----------------------------------------------------------------------------
     def encode(self, name: str, values: Mapping[str, Number]) -> can.Message:

@@ -21,9 +21,10 @@ error message; the fast path only handles the good case.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
+from hil.errors import EncodeError
 from hil.protocol.e2e import COUNTER_MODULO, CRC8_TABLE, CRC8_XOROUT
 from hil.protocol.layout import (
     COUNTER_SIGNAL,
@@ -83,25 +84,35 @@ def compile_packer(layout: MessageLayout, order: tuple[str, ...] | None = None) 
 
 
 def compile_framer(
-    layout: MessageLayout, order: tuple[str, ...], message: Callable[..., Any]
+    layout: MessageLayout,
+    order: tuple[str, ...],
+    message: Callable[..., Any],
+    fixed: Mapping[str, Number] | None = None,
 ) -> Callable[..., Any]:
     """``framer(*values) -> message(arbitration_id=..., data=payload, ...)``: the packer of
     :func:`compile_packer` and the frame around it in one call (``message`` is
-    ``can.Message``; identifier, format and BRS from the layout)."""
+    ``can.Message``; identifier, format and BRS from the layout).
+
+    ``fixed`` gives signals a constant value (range-checked here, once): they are left out of
+    the arguments, which are the other names of ``order`` in that order."""
     frame = (
         f"_message(arbitration_id={layout.frame_id}, data={{}}, is_extended_id=False, "
         f"is_fd={layout.is_fd}, bitrate_switch={layout.bitrate_switch})"
     )
-    source, namespace = _packer_source(layout, order, "framer", frame)
+    source, namespace = _packer_source(layout, order, "framer", frame, fixed or {})
     namespace["_message"] = message
     return _compile(source, "framer", namespace, layout)  # type: ignore[no-any-return]
 
 
 def _packer_source(
-    layout: MessageLayout, order: tuple[str, ...] | None, name: str, result: str
+    layout: MessageLayout,
+    order: tuple[str, ...] | None,
+    name: str,
+    result: str,
+    fixed: Mapping[str, Number] | None = None,
 ) -> tuple[str, dict[str, Any]]:
     """Source of a packer named ``name`` returning ``result`` (``"b"``, or a format string
-    whose ``{}`` is the payload expression)."""
+    whose ``{}`` is the payload expression); ``fixed`` signals are constants, not arguments."""
     if order is None:
         order = layout.signal_names
     if sorted(order) != sorted(layout.signal_names):
@@ -109,19 +120,31 @@ def _packer_source(
             f"message {layout.label()}: argument order {list(order)} does not name exactly the "
             f"signals {list(layout.signal_names)}"
         )
-    sigs = [layout.signal(name) for name in order]
+    fixed = fixed or {}
+    constant = 0  # the fixed signals' bits, as the generic pack() computes them
+    for fixed_name, value in fixed.items():
+        sig = layout.signal(fixed_name)
+        if not sig.minimum <= value <= sig.maximum:
+            raise EncodeError(
+                f"message {layout.label()}: signal '{fixed_name}' value {value!r} is outside "
+                f"the DBC range [{sig.minimum}, {sig.maximum}]"
+            )
+        constant |= (round((value - sig.offset) / sig.scale) & sig.mask) << sig.start
+    sigs = [layout.signal(name) for name in order if name not in fixed]
     args = [f"v{i}" for i in range(len(sigs))]
     checks = []
-    terms = []
+    terms = [str(constant)] if fixed else []
     for arg, sig in zip(args, sigs, strict=True):
         checks.append(f"{sig.minimum!r} <= {arg} <= {sig.maximum!r}")
         if _is_identity(sig):
             raw = f"round({arg})"
+        elif sig.offset == 0:  # v - 0 is v exactly (-0.0 included): the same quotient
+            raw = f"round({arg} / {sig.scale!r})"
         else:
             raw = f"round(({arg} - {sig.offset!r}) / {sig.scale!r})"
         terms.append(f"(({raw} & {sig.mask}) << {sig.start})")
     wrap = "{}" if result == "b" else result
-    slow = f"_slow(_layout, dict(zip(_names, ({', '.join(args)},))))"
+    slow = f"_slow(_layout, {{**_fixed, **dict(zip(_names, ({', '.join(args)},)))}})"
     lines = [f"def {name}({', '.join(args)}):"]
     lines.append("    try:")
     lines.append(f"        ok = {' and '.join(checks) or 'True'}")
@@ -135,7 +158,14 @@ def _packer_source(
     if layout.crc_index is not None:
         lines.append(f"    b[{layout.crc_index}] = {_crc_expression(layout, 'b')}")
     lines.append(f"    return {wrap.format('b')}")
-    namespace = {"_t": CRC8_TABLE, "_slow": pack, "_layout": layout, "_names": order}
+    names = tuple(name for name in order if name not in fixed)
+    namespace = {
+        "_t": CRC8_TABLE,
+        "_slow": pack,
+        "_layout": layout,
+        "_names": names,
+        "_fixed": dict(fixed),
+    }
     return "\n".join(lines) + "\n", namespace
 
 
@@ -198,10 +228,11 @@ def compile_receiver(layout: MessageLayout, order: tuple[str, ...]) -> Callable[
         index[name] = i
         if _full_range(sig) and name not in order and name != COUNTER_SIGNAL:
             continue  # no check and not returned: not extracted
-        body.append(f"        r{i} = (a >> {sig.start}) & {sig.mask}")
-        if sig.is_signed:
-            body.append(f"        if r{i} & {1 << (sig.length - 1)}:")
-            body.append(f"            r{i} -= {1 << sig.length}")
+        if sig.is_signed:  # two's complement without a branch: (u + h) mod 2h - h
+            half = 1 << (sig.length - 1)
+            body.append(f"        r{i} = ((a >> {sig.start}) + {half} & {sig.mask}) - {half}")
+        else:
+            body.append(f"        r{i} = (a >> {sig.start}) & {sig.mask}")
         if not _full_range(sig):
             checks.append(f"{sig.raw_min} <= r{i} <= {sig.raw_max}")
     if checks:
@@ -219,7 +250,13 @@ def compile_receiver(layout: MessageLayout, order: tuple[str, ...]) -> Callable[
     for name in order:
         sig = layout.signal(name)
         raw = f"r{index[name]}"
-        items.append(raw if _is_identity(sig) else f"{raw} * {sig.scale!r} + {sig.offset!r}")
+        if _is_identity(sig):
+            items.append(raw)
+        elif sig.offset == 0 and isinstance(sig.scale, float):
+            # int * float is never -0.0, so "+ 0" (what compile_unpacker adds) changes nothing
+            items.append(f"{raw} * {sig.scale!r}")
+        else:
+            items.append(f"{raw} * {sig.scale!r} + {sig.offset!r}")
     body.append(f"        return ({', '.join(items)},)")
     head = ["def receiver(dec):", "    _last = dec._last"]
     source = "\n".join([*head, *body, "    return receive", ""])
