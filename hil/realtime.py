@@ -4,10 +4,15 @@ hygiene a fixed-rate loop in CPython needs (shared/reference/realtime-python.md)
 **The master** runs on ``time.monotonic()`` with absolute deadlines ``t0 + k T`` (no drift) and
 sends the SYNC at the start of each period. It *waits by sleeping* (``clock_nanosleep`` since
 Python 3.11, timer slack 1 us): a spin would keep the GIL from the emulator thread of the same
-process, which then answers late. A cycle that overruns its period is counted and the loop
-*skips* to the current period (never bursts to catch up); a unit whose feedback or neighbour
-frames did not arrive in time sends nothing for that cycle (the drive holds its last command),
-counted per leg, and the cycle is closed with the node's deadline hook.
+process, which then answers late. A SYNC that comes a period or more late is an overrun: the
+loop *skips* the periods already gone (counted; it never bursts to catch up) and sends the next
+SYNC at once. As in CiA 301, the SYNC counter counts SYNCs sent, not periods: the skipped
+periods move the time base (``t0`` slips by them), the next SYNC carries the next cycle number,
+and so the overrun is seen where it is, by the ``sync_overrun`` check and the drives' SYNC
+watchdog on their own clock, not as alive-counter jumps of every frame of the cycle (which are
+frames lost on the bus). A unit whose feedback or neighbour frames did not arrive in time sends
+nothing for that cycle (the drive holds its last command), counted per leg, and the cycle is
+closed with the node's deadline hook.
 
 **Slack work.** Once the cycle's commands are out, the time left until the next deadline is
 slack: the loop writes the deferred MCAP queue there (:class:`hil.record.DeferredFrameRecorder`)
@@ -247,11 +252,11 @@ def realtime_master(
             now = monotonic()
             late_by = now - deadline
             if late_by >= period_s:  # overrun: skip the periods already gone, never burst
-                missed = min(int(late_by // period_s), n - 1 - k)  # the last SYNC is sent
+                missed = int(late_by // period_s)
                 overruns += 1
                 skipped += missed
                 node.note_overrun(k, missed)
-                k += missed
+                t0 += missed * period_s  # the time base slips; the SYNC counter does not
                 deadline = t0 + k * period_s
                 late_by = now - deadline
             lateness.add(late_by * 1e6)

@@ -149,8 +149,11 @@ def test_realtime_master_statistics_are_consistent() -> None:
     t.join(30)
     assert not errors, errors
     rt = stats.extra["realtime"]
-    # every SYNC cycle of the run (handshake, trajectory, stop) was run or skipped
-    assert rt["cycles_run"] + rt["cycles_skipped"] == stats.cycles
+    # every SYNC of the run (handshake, trajectory, stop) is a cycle run; an overrun skips
+    # periods (time), never SYNC counter values (CiA 301: the counter counts SYNCs sent)
+    assert rt["cycles_run"] == stats.cycles
+    assert rt["cycles_skipped"] >= rt["overruns"] >= 0
+    assert (rt["overruns"] == 0) == (rt["cycles_skipped"] == 0)
     life = stats.extra["lifecycle"]
     assert life[-1]["to"] in ("inactive", "fault")
     if life[-1]["to"] == "inactive":  # the whole trajectory, then the normal stop
@@ -164,11 +167,11 @@ def test_realtime_master_statistics_are_consistent() -> None:
     assert set(rt["legs"]) == {1, 2, 3, 4, 5, 6}
     assert stats.extra["transmit"]["policy"] == "drop"
     assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"]
-    if rt["last_sync_late_us"] >= 1e6 / rate:
-        # the final SYNC is always sent, even when an overrun hits it: counted
-        assert rt["overruns"] > 0
-        return
+    # after an overrun the time base slips to the current period: every SYNC goes out less
+    # than a period after its (slipped) deadline
     assert rt["sync_lateness_us"]["max"] < 1e6 / rate
+    if rt["overruns"]:
+        return
     # absolute deadlines: lateness below a period bounds the drift over the run
     assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
 

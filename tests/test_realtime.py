@@ -271,7 +271,8 @@ def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_pat
     stats = json.loads((out / "stats.json").read_text())
     rt = stats["realtime"]
     assert (out / "results.json").exists() and (out / "latency.png").stat().st_size > 1000
-    assert rt["cycles_run"] + rt["cycles_skipped"] == stats["sync_cycles"]
+    assert rt["cycles_run"] == stats["sync_cycles"]  # an overrun skips periods, not SYNCs
+    assert (rt["overruns"] == 0) == (rt["cycles_skipped"] == 0)
     assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
     assert rt["latency"]["cycles"] == rt["cycles_run"]
     lat = rt["latency"]["sync_to_last_command_us"]
