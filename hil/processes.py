@@ -49,7 +49,8 @@ from hil.realtime import (
     serve_realtime,
     warm_up,
 )
-from hil.record import DeferredFrameRecorder, FrameRecorder, McapRecorder, record_truth
+from hil.record import FrameRecorder, McapRecorder, record_truth
+from hil.record_process import ProcessFrameRecorder, RecordingProcess
 from hil.rt_stats import LatencyProbe, Taps
 from hil.transmit import GuardedBus
 from plant_emulator.node import TruthHook
@@ -80,26 +81,52 @@ def _recv(bus: can.BusABC | GuardedBus, timeout_s: float, what: str) -> can.Mess
     return msg
 
 
-def open_recorder(cfg: LoopConfig, setup: RunSetup, role: str, **extra: str) -> McapRecorder | None:
+Recorder = McapRecorder | RecordingProcess
+Tap = FrameRecorder | ProcessFrameRecorder
+
+
+def open_recorder(
+    cfg: LoopConfig, setup: RunSetup, role: str, *, in_process: bool = True, **extra: str
+) -> Recorder | None:
     """The recorder of a participant process (``cfg.record_path``; None: no recording), with
-    the same ``run`` metadata as a lock-step run's plus ``role``. Prints a ready line."""
+    the same ``run`` metadata as a lock-step run's plus ``role``. ``in_process=False`` (the
+    realtime loops): a writer process (:mod:`hil.record_process`). Prints a ready line."""
     if cfg.record_path is None:
         return None
     dbc_text = Path(setup.protocol.source).read_text(encoding="utf-8")
     params_source = str(setup.params.source)
     metadata = run_metadata(cfg, setup.profile, params_source, dbc_text, mode=role, **extra)
-    recorder = McapRecorder(cfg.record_path, metadata=metadata, dbc_text=dbc_text)
+    recorder: Recorder
+    if in_process:
+        recorder = McapRecorder(cfg.record_path, metadata=metadata, dbc_text=dbc_text)
+    else:
+        recorder = RecordingProcess(
+            cfg.record_path,
+            metadata=metadata,
+            dbc_text=dbc_text,
+            dbc_path=setup.protocol.source,
+            bus_name=cfg.bus.interface,
+        )
     print(f"recording to {cfg.record_path}", flush=True)
     return recorder
 
 
-def _close(recorder: McapRecorder | None, tap: FrameRecorder | None, stats: ProcessStats) -> None:
-    if recorder is not None:
-        if isinstance(tap, DeferredFrameRecorder):
-            tap.flush()  # what the loop had not written yet (an error, a signal)
-        recorder.close()
-        if tap is not None:
-            stats.extra["recording"] = {"path": str(recorder.path), **tap.stats()}
+def _tap_for(recorder: Recorder | None, setup: RunSetup, bus_name: str) -> Tap | None:
+    if recorder is None:
+        return None
+    if isinstance(recorder, RecordingProcess):
+        return ProcessFrameRecorder(recorder)
+    return FrameRecorder(recorder, setup.protocol, bus_name)
+
+
+def _close(recorder: Recorder | None, tap: Tap | None, stats: ProcessStats) -> None:
+    if recorder is None:
+        return
+    if isinstance(tap, ProcessFrameRecorder):
+        tap.flush()  # what the loop had not handed over yet (an error, a signal)
+    recorder.close()
+    if tap is not None:
+        stats.extra["recording"] = {"path": str(recorder.path), **tap.stats()}
 
 
 def serve_emulator(
@@ -122,8 +149,8 @@ def serve_emulator(
     realtime demo's log).
 
     With ``cfg.record_path`` every frame the emulator receives and sends is recorded, with the
-    plant's ground-truth pose (``/emulator/truth``) and the run metadata; in a realtime run the
-    frames are written in the slack between SYNCs (:class:`DeferredFrameRecorder`)."""
+    plant's ground-truth pose (``/emulator/truth``) and the run metadata; in a realtime run a
+    writer process writes them (:mod:`hil.record_process`)."""
     setup = prepare(cfg)
     driven = make_driven_plant(setup, cfg)
     stats = ProcessStats("emulator")
@@ -138,8 +165,9 @@ def serve_emulator(
         spare = make_driven_plant(setup, cfg)  # load the compiled kernel before the first SYNC
         spare.advance(setup.period_s)
     mode = "realtime, drives' own clock" if realtime else "lock-step, SYNC-driven"
-    recorder = open_recorder(cfg, setup, f"emulate ({mode})")
-    tap: FrameRecorder | None = None
+    writer_process = realtime and opts.defer_recording
+    recorder = open_recorder(cfg, setup, f"emulate ({mode})", in_process=not writer_process)
+    tap = _tap_for(recorder, setup, cfg.bus.interface)
     try:
         user_truth = on_truth
         if recorder is not None:
@@ -156,14 +184,7 @@ def serve_emulator(
         with cfg.bus.open(
             fd=setup.profile.fd, can_filters=node.can_filters(), wall_clock=realtime
         ) as raw:
-            deferred: DeferredFrameRecorder | None = None
-            if recorder is not None:
-                if realtime and opts.defer_recording:
-                    tap = deferred = DeferredFrameRecorder(
-                        recorder, setup.protocol, cfg.bus.interface
-                    )
-                else:
-                    tap = FrameRecorder(recorder, setup.protocol, cfg.bus.interface)
+            deferred = tap if isinstance(tap, ProcessFrameRecorder) else None
             bus = GuardedBus(raw if plan is None else plan.wrap(raw), "retry", tap=tap)
             node.bus = bus  # type: ignore[assignment]
             if realtime:
@@ -225,7 +246,7 @@ def run_controller(
     options: RealtimeOptions | None = None,
     on_command: CycleHook | None = None,
     metadata: Mapping[str, str] | None = None,
-    before_close: Callable[[McapRecorder], None] | None = None,
+    before_close: Callable[[Recorder], None] | None = None,
     say: Callable[[str], None] = _say,
 ) -> ProcessStats:
     """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC.
@@ -237,8 +258,8 @@ def run_controller(
 
     With ``cfg.record_path`` every frame the process receives (its own come back too:
     ``receive_own_messages``) and every frame it sends is recorded, with the run metadata; in
-    a realtime run the frames are written in each cycle's slack (:class:`DeferredFrameRecorder`:
-    none is dropped)."""
+    a realtime master's run a writer process writes them, handed over once per cycle in the
+    slack (:mod:`hil.record_process`: none is dropped)."""
     setup = prepare(cfg)
     node = make_controller(setup, cfg, legs=legs, sync_master=sync_master, on_command=on_command)
     stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
@@ -248,20 +269,18 @@ def run_controller(
         if opts.warm_up:
             stats.extra["warm_up_s"] = round(warm_up(cfg), 3)
     mode = "realtime" if realtime else "lock-step"
+    # the realtime master hands its log to a writer process once per cycle; a follower has no
+    # schedule to find slack in, so it writes as frames come
+    writer_process = realtime and sync_master and opts.defer_recording
     recorder = open_recorder(
         cfg,
         setup,
         f"run ({mode}{', SYNC master' if sync_master else ''})",
+        in_process=not writer_process,
         legs=repr(list(legs)),
         **dict(metadata or {}),
     )
-    tap: FrameRecorder | None = None
-    if recorder is not None:
-        # the realtime master writes in each cycle's slack; a follower has no schedule to
-        # find slack in, so it writes as frames come
-        deferred = realtime and sync_master and opts.defer_recording
-        kind = DeferredFrameRecorder if deferred else FrameRecorder
-        tap = kind(recorder, setup.protocol, cfg.bus.interface)
+    tap = _tap_for(recorder, setup, cfg.bus.interface)
     try:
         _run_controller_loop(
             cfg, setup, node, stats, tap, legs, sync_master, timeout_s, realtime, opts
@@ -278,7 +297,7 @@ def _run_controller_loop(
     setup: RunSetup,
     node: ControllerNode,
     stats: ProcessStats,
-    tap: FrameRecorder | None,
+    tap: Tap | None,
     legs: Sequence[int],
     sync_master: bool,
     timeout_s: float,
@@ -297,7 +316,7 @@ def _run_controller_loop(
         killed = cfg.kill_controller_at_cycle  # tests: the process dies there (no NMT stop)
         if sync_master and realtime:
             _start_network(node, bus, timeout_s)  # type: ignore[arg-type]
-            deferred = tap if isinstance(tap, DeferredFrameRecorder) else None
+            deferred = tap if isinstance(tap, ProcessFrameRecorder) else None
             if deferred is not None:
                 deferred.flush()  # the start-up frames, before the first SYNC
             stats.extra["realtime"] = realtime_master(

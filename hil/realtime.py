@@ -15,9 +15,10 @@ nothing for that cycle (the drive holds its last command), counted per leg, and 
 closed with the node's deadline hook.
 
 **Slack work.** Once the cycle's commands are out, the time left until the next deadline is
-slack: the loop writes the deferred MCAP queue there (:class:`hil.record.DeferredFrameRecorder`)
-and runs the young generations of the garbage collector, never closer than
-``SLACK_MARGIN_S`` to the next SYNC.
+slack: the loop handles what is queued on its bus, hands the cycle's frames to the MCAP writer
+process (:class:`hil.record_process.ProcessFrameRecorder`, one non-blocking pipe write) and
+runs the young generations of the garbage collector, never closer than ``SLACK_MARGIN_S`` to
+the next SYNC.
 
 **Hygiene** (:func:`prepare_process`, each lever optional and measured by
 ``make bench-realtime``):
@@ -49,7 +50,7 @@ from typing import Any
 
 from hil.controller_node import ControllerNode
 from hil.errors import ConfigError
-from hil.record import DeferredFrameRecorder
+from hil.record_process import ProcessFrameRecorder
 from hil.rt_stats import Histogram, LatencyProbe
 
 SLACK_MARGIN_S = 0.00025
@@ -221,7 +222,7 @@ def realtime_master(
     *,
     killed_at: int | None = None,
     probe: LatencyProbe | None = None,
-    recorder: DeferredFrameRecorder | None = None,
+    recorder: ProcessFrameRecorder | None = None,
     gc_control: GcControl | None = None,
 ) -> dict[str, Any]:
     """Fixed-rate loop with absolute deadlines; returns the run's realtime statistics."""
@@ -346,7 +347,6 @@ def realtime_master(
         stats["latency"] = probe.summary()
     if recorder is not None:
         recorder.flush()
-        stats["recording"] = recorder.stats()
     return stats
 
 
@@ -356,7 +356,7 @@ def serve_realtime(
     period_s: float,
     timeout_s: float,
     *,
-    recorder: DeferredFrameRecorder | None = None,
+    recorder: ProcessFrameRecorder | None = None,
     on_idle: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """The drives' own clock: a period after the last SYNC (or idle period) without a new
@@ -384,19 +384,13 @@ def serve_realtime(
             t = perf()
             node.advance_pending()
             per_advance.add((perf() - t) * 1e6)
+            if recorder is not None:
+                recorder.drain(math.inf)  # the period's frames to the writer process
             continue
-        msg = None
-        if recorder is not None and recorder.backlog and due is not None and due - now > period_s:
-            # the first half period after a SYNC: write the log between frames
-            msg = bus.recv(timeout=0)
-            if msg is None:
-                recorder.drain(min(due - period_s, now + 0.0002))
-                continue
-        if msg is None:
-            wait = period_s if due is None else max(0.0, due - now)
-            if node.advance_due:
-                wait = min(wait, max(0.0, advance_by - now))
-            msg = bus.recv(timeout=wait)
+        wait = period_s if due is None else max(0.0, due - now)
+        if node.advance_due:
+            wait = min(wait, max(0.0, advance_by - now))
+        msg = bus.recv(timeout=wait)
         if msg is not None:
             last_frame = monotonic()
             cycle = node.cycle
@@ -422,7 +416,6 @@ def serve_realtime(
         "compute_per_advance_us": per_advance.summary(),
         "compute_per_frame_us": per_frame.summary(),
         "idle_periods": idle,
-        **({"recording": recorder.stats()} if recorder is not None else {}),
     }
 
 

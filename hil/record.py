@@ -13,11 +13,9 @@ small (``chunk_size``), so a crash loses at most the last chunk; :meth:`close` i
 
 from __future__ import annotations
 
-import copy
 import json
 import time
-from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -183,8 +181,12 @@ class McapRecorder:
 TRUTH_UNITS = {"X": "m", "Y": "m", "Z": "m", "alpha": "rad", "beta": "rad", "gamma": "rad"}
 
 
-def record_truth(recorder: McapRecorder, t_s: float, pose: Any) -> None:
-    """The emulator's ground-truth pose on ``/emulator/truth``."""
+def record_truth(recorder: Any, t_s: float, pose: Any) -> None:
+    """The emulator's ground-truth pose on ``/emulator/truth`` (of a :class:`McapRecorder`, or
+    through a :class:`hil.record_process.RecordingProcess`'s pipe)."""
+    if not isinstance(recorder, McapRecorder):
+        recorder.record_truth(t_s, pose)
+        return
     recorder.record_signals(
         "/emulator/truth", t_s, dict(zip(TRUTH_UNITS, pose.tolist(), strict=True)), TRUTH_UNITS
     )
@@ -233,66 +235,3 @@ class FrameRecorder:
             "frames_recorded": self.recorder.frames_recorded.get(self.bus_name, 0),
             "messages_recorded": self.recorder.messages_recorded,
         }
-
-
-class DeferredFrameRecorder(FrameRecorder):
-    """A :class:`FrameRecorder` for a fixed-rate loop: the tap only queues the frame (with its
-    time stamp, taken as :class:`FrameRecorder` takes it); the loop writes the queue with
-    :meth:`drain` in the slack of a cycle, and :meth:`flush` writes the rest at the end. Writing
-    a frame costs about 25 us (JSON of the raw frame and of its decoded signals, MCAP), so
-    writing inline would spend a third of a 1 ms period on the log at the FD profile's 13+
-    frames per cycle. Nothing is dropped: a queue longer than ``max_backlog`` frames is written
-    at once (counted in ``forced``), whatever the cycle's slack."""
-
-    def __init__(
-        self,
-        recorder: McapRecorder,
-        protocol: Protocol,
-        bus_name: str,
-        *,
-        max_backlog: int = 20_000,
-    ) -> None:
-        super().__init__(recorder, protocol, bus_name)
-        self._queue: deque[tuple[can.Message, str, float]] = deque()
-        self.max_backlog = max_backlog
-        self.forced = 0
-        self.peak_backlog = 0
-
-    def __call__(self, msg: can.Message, direction: str) -> None:
-        queue = self._queue
-        if direction == "tx":  # the sender may reuse its message object: keep this payload
-            sent = copy.copy(msg)
-            sent.data = bytearray(msg.data)
-            queue.append((sent, direction, time.time()))
-        else:  # a received frame is the bus's own copy
-            queue.append((msg, direction, msg.timestamp))
-        if len(queue) > self.max_backlog:
-            self.forced += 1
-            self.flush()
-
-    @property
-    def backlog(self) -> int:
-        return len(self._queue)
-
-    def drain(self, until: float, clock: Callable[[], float] = time.monotonic) -> int:
-        """Write queued frames while ``clock() < until``; returns how many were written."""
-        queue = self._queue
-        n = len(queue)
-        if n > self.peak_backlog:
-            self.peak_backlog = n
-        done = 0
-        while queue and clock() < until:
-            for _ in range(4):  # a few frames per clock read
-                if not queue:
-                    break
-                self.write(*queue.popleft())
-                done += 1
-        return done
-
-    def flush(self) -> None:
-        queue = self._queue
-        while queue:
-            self.write(*queue.popleft())
-
-    def stats(self) -> dict[str, int]:
-        return {**super().stats(), "peak_backlog": self.peak_backlog, "forced_writes": self.forced}

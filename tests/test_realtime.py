@@ -1,4 +1,4 @@
-"""The realtime building blocks (hil.realtime, hil.rt_stats, the deferred recorder, the
+"""The realtime building blocks (hil.realtime, hil.rt_stats, the log's writer process, the
 emulator's integration in slack) and ``hil demo --realtime``.
 
 Nothing here checks that this machine holds a rate: wall-clock tests check that the
@@ -27,7 +27,8 @@ from hil.lockstep import BusConfig, LoopConfig, run_lockstep
 from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.protocol.codec import Protocol
 from hil.realtime import GcControl, RealtimeOptions, parse_cpu_list, prepare_process
-from hil.record import DeferredFrameRecorder, FrameRecorder, McapRecorder
+from hil.record import FrameRecorder, McapRecorder
+from hil.record_process import ProcessFrameRecorder, RecordingProcess
 from hil.replay import read_log
 from hil.rt_stats import Histogram, LatencyProbe, latency_histograms
 
@@ -124,12 +125,12 @@ def test_latency_probe_stamps_sent_frames_when_they_go_out() -> None:
     assert lat["n"] == 1 and 0.0 <= lat["max"] < 1e6
 
 
-# --- deferred recording ----------------------------------------------------------------------
+# --- the writer process of a realtime log ----------------------------------------------------
 def _frames(proto: Protocol, n: int) -> list[tuple[can.Message, str]]:
     out = []
     for k in range(n):
         fb = proto.encode_feedback(
-            1 + k % 6, position_m=3.2, velocity_m_s=0.01 * k, status=0x37, counter=k % 16, fd=True
+            1 + k % 6, position_m=3.2, velocity_m_s=0.001 * (k % 1000), status=0x37, counter=k % 16, fd=True
         )
         fb.timestamp = 10.0 + k * 1e-4
         out.append((fb, "rx"))
@@ -137,50 +138,89 @@ def _frames(proto: Protocol, n: int) -> list[tuple[can.Message, str]]:
     return out
 
 
-def _record(path: Path, tap_kind: type, frames: list[tuple[can.Message, str]]) -> Any:
+def _writer(path: Path) -> RecordingProcess:
+    return RecordingProcess(
+        path, metadata={"run": "x"}, dbc_text="", dbc_path=None, bus_name="virtual"
+    )
+
+
+def test_the_writer_process_writes_what_the_inline_recorder_writes(tmp_path: Path) -> None:
     proto = Protocol.load()
-    recorder = McapRecorder(path, metadata={"run": "x"}, dbc_text="")
-    tap = tap_kind(recorder, proto, "virtual")
-    for msg, direction in frames:
+    recorder = McapRecorder(tmp_path / "inline.mcap", metadata={"run": "x"}, dbc_text="")
+    inline = FrameRecorder(recorder, proto, "virtual")
+    for msg, direction in _frames(proto, 300):
+        inline.write(msg, direction, msg.timestamp if direction == "rx" else 1.0)
+    recorder.close()
+    writer = _writer(tmp_path / "child.mcap")
+    tap = ProcessFrameRecorder(writer)
+    for i, (msg, direction) in enumerate(_frames(proto, 300)):
         tap(msg, direction)
         if direction == "tx":  # a sender that reuses its message object must not matter
             msg.data[1] ^= 0xFF
-    if isinstance(tap, DeferredFrameRecorder):
-        assert tap.backlog == len(frames)
-        tap.drain(until=-math.inf)  # no slack: nothing written
-        assert tap.backlog == len(frames)
-        tap.flush()
-    recorder.close()
-    return tap
-
-
-def test_the_deferred_recorder_writes_what_the_inline_one_writes(tmp_path: Path) -> None:
-    proto = Protocol.load()
-    inline = _record(tmp_path / "inline.mcap", FrameRecorder, _frames(proto, 300))
-    deferred = _record(tmp_path / "deferred.mcap", DeferredFrameRecorder, _frames(proto, 300))
-    assert deferred.stats()["frames_recorded"] == inline.stats()["frames_recorded"] == 600
-    a = read_log(tmp_path / "inline.mcap")
-    b = read_log(tmp_path / "deferred.mcap")
-    key = [(f.arbitration_id, bytes(f.data)) for _, f in b.frames]
-    assert len(b.frames) == 600
-    # the payload as it was when sent, not as the sender changed it afterwards
-    assert key[1][1] == bytes(proto.encode_sync(0, fd=True).data)
-    rx_a = [(f.arbitration_id, bytes(f.data), f.timestamp) for _, f in a.frames[::2]]
-    rx_b = [(f.arbitration_id, bytes(f.data), f.timestamp) for _, f in b.frames[::2]]
-    assert rx_a == rx_b  # the received frames, with their bus time stamps
-
-
-def test_a_long_backlog_is_written_not_dropped(tmp_path: Path) -> None:
-    proto = Protocol.load()
-    recorder = McapRecorder(tmp_path / "x.mcap", metadata={"run": "x"}, dbc_text="")
-    tap = DeferredFrameRecorder(recorder, proto, "virtual", max_backlog=50)
-    for msg, direction in _frames(proto, 100):
-        tap(msg, direction)
-    assert tap.forced >= 3 and tap.backlog <= 50
+        if i % 26 == 25:
+            tap.drain(math.inf)  # a cycle's frames to the writer
+    assert tap.backlog <= 26
     tap.flush()
-    recorder.close()
-    assert tap.stats()["frames_recorded"] == 200
-    assert tap.stats()["forced_writes"] == tap.forced
+    writer.close()
+    stats = tap.stats()
+    assert stats["frames_recorded"] == 600 == stats["frames_received"] + stats["frames_sent"]
+    a = read_log(tmp_path / "inline.mcap").frames
+    b = read_log(tmp_path / "child.mcap").frames
+    assert len(b) == 600
+    # the payload as it was when sent, not as the sender changed it afterwards
+    assert bytes(b[1][1].data) == bytes(proto.encode_sync(0, fd=True).data)
+    same = [(f.arbitration_id, bytes(f.data), f.timestamp, f.is_fd) for _, f in a[::2]]
+    assert same == [(f.arbitration_id, bytes(f.data), f.timestamp, f.is_fd) for _, f in b[::2]]
+    assert all(f.is_fd and f.bitrate_switch for _, f in b)
+
+
+def test_a_full_pipe_delays_frames_and_loses_none(tmp_path: Path) -> None:
+    """Far more than the pipe holds, handed over without waiting: what the pipe cannot take
+    stays in the parent's buffer; a backlog beyond the limit is written with a blocking write
+    (counted); at the end every frame is in the log."""
+    proto = Protocol.load()
+    writer = _writer(tmp_path / "x.mcap")
+    tap = ProcessFrameRecorder(writer, max_backlog=5000)
+    frames = _frames(proto, 15_000)
+    for i, (msg, direction) in enumerate(frames):
+        tap(msg, direction)
+        if i % 20 == 19:
+            tap.drain(math.inf)
+    tap.flush()
+    writer.close()
+    assert tap.stats()["frames_recorded"] == len(frames)
+    assert len(read_log(tmp_path / "x.mcap").frames) == len(frames)
+
+
+def test_a_killed_recording_process_leaves_a_readable_log(tmp_path: Path) -> None:
+    """SIGKILL of the process that records: its writer sees the pipe end, writes what it had
+    been handed and closes the file."""
+    path = tmp_path / "killed.mcap"
+    code = f"""
+import os, signal
+from pathlib import Path
+from hil.protocol.codec import Protocol
+from hil.record_process import ProcessFrameRecorder, RecordingProcess
+from tests.test_realtime import _frames
+w = RecordingProcess(Path({str(path)!r}), metadata={{"run": "x"}}, dbc_text="", dbc_path=None,
+                     bus_name="virtual")
+tap = ProcessFrameRecorder(w)
+for msg, d in _frames(Protocol.load(), 500):
+    tap(msg, d)
+tap.flush()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=120, check=False)
+    assert done.returncode == -9
+    for _ in range(100):  # the writer finishes on its own, after its parent died
+        log = read_log(path) if path.exists() else None
+        if log is not None and log.error is None and len(log.frames) == 1000:
+            break
+        import time
+
+        time.sleep(0.1)
+    assert log is not None and log.error is None, log and log.error
+    assert len(log.frames) == 1000
 
 
 # --- the emulator's integration in the period's slack -----------------------------------------
@@ -348,7 +388,7 @@ def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
     rec = stats.extra["recording"]
     assert rec["frames_received"] + rec["frames_sent"] == rec["frames_recorded"]
     assert len(read_log(tmp_path / "master.mcap").frames) == rec["frames_recorded"]
-    assert rec["peak_backlog"] >= 1
+    assert rec["peak_backlog"] >= 1 and rec["writer"] == "child process"
     assert len(read_log(tmp_path / "emu.mcap").frames) > 0
     assert np.isfinite(stats.extra["realtime"]["sync_lateness_us"]["p50"])
 

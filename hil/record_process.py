@@ -1,0 +1,301 @@
+"""The MCAP log of a realtime participant, written by a child process.
+
+Writing one frame to MCAP costs about 25 us in Python (JSON of the raw frame and of its decoded
+signals, the MCAP records, zstd): at the FD profile's 1 kHz with some twenty frames per cycle
+that is half a core, which a fixed-rate loop cannot spend in its own thread (the slack of a
+cycle is shorter, and in the realtime demo the emulator thread needs the same GIL). So the
+loop's tap (:class:`ProcessFrameRecorder`) only packs each frame into a buffer (about 1 us),
+and once per cycle, in the slack, hands the buffer to a writer process through a pipe without
+blocking; the writer (``python -m hil.record_process`` semantics, started with ``spawn``) runs
+the ordinary :class:`hil.record.FrameRecorder` into the MCAP file.
+
+Nothing is dropped: a batch the pipe cannot take now stays in the parent's buffer and goes
+with the next one; a backlog above ``max_backlog`` frames is written with a blocking write
+(counted in ``forced_writes``). At the end the parent sends an empty batch; the writer closes
+the file (summary, index) and reports its counts. If the parent dies (SIGKILL) the writer
+sees the pipe's end, writes what it had and closes the file: the log stays readable. The
+writer ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent
+unwinds and closes the log through the pipe).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import multiprocessing
+import os
+import signal
+import struct
+import time
+from collections.abc import Mapping
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import can
+
+from hil.errors import HilError
+
+_FRAME = struct.Struct("<BdIHB")  # kind 0, timestamp, id, flags, payload length
+_TRUTH = struct.Struct("<Bd6d")  # kind 1, time, pose
+_LEN = struct.Struct("!i")  # multiprocessing.Connection's framing
+_F_SETPIPE_SZ = 1031
+PIPE_BYTES = 1 << 20
+"""The pipe's capacity (Linux F_SETPIPE_SZ; the default pipe-max-size): about half a second of
+the FD profile's traffic at 1 kHz."""
+START_TIMEOUT_S = 60.0
+CLOSE_TIMEOUT_S = 120.0
+
+_EXT, _FD, _BRS, _ERR, _RTR, _RX, _TX = (1 << i for i in range(7))
+
+
+def _writer_main(
+    conn: Connection,
+    done: Connection,
+    path: str,
+    metadata: dict[str, str],
+    dbc_text: str | None,
+    dbc_path: str | None,
+    bus_name: str,
+) -> None:
+    """The writer process: batches from ``conn`` into the MCAP file, counts back on ``done``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from hil.protocol.codec import Protocol
+    from hil.record import FrameRecorder, McapRecorder, record_truth
+
+    recorder = McapRecorder(path, metadata=metadata, dbc_text=dbc_text)
+    frames = FrameRecorder(recorder, Protocol.load(dbc_path), bus_name)
+    done.send_bytes(b"ready")
+    ended = "end of run"
+    try:
+        while True:
+            try:
+                batch = conn.recv_bytes()
+            except (EOFError, OSError):
+                ended = "the recording process ended without closing the log"
+                break
+            if not batch:
+                break
+            view = memoryview(batch)
+            i = 0
+            while i < len(view):
+                if view[i] == 0:
+                    _, stamp, fid, flags, n = _FRAME.unpack_from(view, i)
+                    i += _FRAME.size
+                    msg = can.Message(
+                        timestamp=stamp,
+                        arbitration_id=fid,
+                        is_extended_id=bool(flags & _EXT),
+                        is_fd=bool(flags & _FD),
+                        bitrate_switch=bool(flags & _BRS),
+                        is_error_frame=bool(flags & _ERR),
+                        is_remote_frame=bool(flags & _RTR),
+                        is_rx=bool(flags & _RX),
+                        data=bytes(view[i : i + n]),
+                    )
+                    i += n
+                    frames.write(msg, "tx" if flags & _TX else "rx", stamp)
+                else:
+                    _, t_s, *pose = _TRUTH.unpack_from(view, i)
+                    i += _TRUTH.size
+                    record_truth(recorder, t_s, _Pose(pose))
+    finally:
+        recorder.close()
+        done.send_bytes(json.dumps({**frames.stats(), "writer": ended}).encode())
+
+
+class _Pose(list):  # type: ignore[type-arg]
+    """A pose list with numpy's ``tolist`` (what :func:`hil.record.record_truth` calls)."""
+
+    def tolist(self) -> list[float]:
+        return list(self)
+
+
+class RecordingProcess:
+    """The writer process of one MCAP file, and the parent's side of its pipe."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        metadata: Mapping[str, str],
+        dbc_text: str | None,
+        dbc_path: str | Path | None,
+        bus_name: str,
+    ) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        ctx = multiprocessing.get_context("spawn")
+        reader, self._conn = ctx.Pipe(duplex=False)
+        done_reader, done_writer = ctx.Pipe(duplex=False)
+        self._done = done_reader
+        self._process = ctx.Process(
+            target=_writer_main,
+            args=(
+                reader,
+                done_writer,
+                str(self.path),
+                {k: str(v) for k, v in metadata.items()},
+                dbc_text,
+                None if dbc_path is None else str(dbc_path),
+                bus_name,
+            ),
+            name="mcap-writer",
+            daemon=False,
+        )
+        self._process.start()
+        reader.close()
+        done_writer.close()
+        if not self._done.poll(START_TIMEOUT_S):
+            self._process.kill()
+            raise HilError(f"recording '{self.path}': the writer process did not start")
+        self._done.recv_bytes()
+        self._fd = self._conn.fileno()
+        with contextlib.suppress(OSError):  # else 64 KiB: more batches wait in our buffer
+            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, PIPE_BYTES)
+        os.set_blocking(self._fd, False)
+        self._pending = bytearray()  # framed batches not yet taken by the pipe
+        self.closed = False
+        self.result: dict[str, Any] = {}
+
+    def send(self, batch: bytes | bytearray, *, block: bool = False) -> None:
+        """Queue one batch (framed as :class:`multiprocessing.connection.Connection` does)
+        and write as much of the queue as the pipe takes now (all of it with ``block``)."""
+        if batch:
+            self._pending += _LEN.pack(len(batch))
+            self._pending += batch
+        self.pump(block=block)
+
+    def pump(self, *, block: bool = False) -> None:
+        pending = self._pending
+        if not pending:
+            return
+        if block:
+            os.set_blocking(self._fd, True)
+        try:
+            while pending:
+                try:
+                    n = os.write(self._fd, pending)
+                except BlockingIOError:
+                    return  # the pipe is full: the rest goes with the next batch
+                except BrokenPipeError as exc:
+                    raise HilError(
+                        f"recording '{self.path}': the writer process is gone ({exc})"
+                    ) from exc
+                del pending[:n]
+        finally:
+            if block:
+                os.set_blocking(self._fd, False)
+
+    def record_truth(self, t_s: float, pose: Any) -> None:
+        """The plant's pose on ``/emulator/truth`` (one record, sent now without blocking)."""
+        self.send(_TRUTH.pack(1, t_s, *(float(x) for x in pose)))
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._pending)
+
+    def close(self) -> dict[str, Any]:
+        """Send the rest and the end; wait for the writer to close the file."""
+        if self.closed:
+            return self.result
+        self.closed = True
+        try:
+            self.pump(block=True)
+            os.set_blocking(self._fd, True)
+            self._conn.send_bytes(b"")
+        finally:
+            self._conn.close()
+        if self._done.poll(CLOSE_TIMEOUT_S):
+            self.result = json.loads(self._done.recv_bytes())
+        self._process.join(CLOSE_TIMEOUT_S)
+        if self._process.exitcode != 0:
+            raise HilError(
+                f"recording '{self.path}': the writer process failed (exit "
+                f"{self._process.exitcode}); the log may be incomplete"
+            )
+        return self.result
+
+
+class ProcessFrameRecorder:
+    """The tap of a realtime loop whose log a :class:`RecordingProcess` writes, with the
+    interface the realtime loops use (``backlog``, ``drain``, ``flush``, ``stats``). A sent
+    frame is stamped with ``time.time()`` when the bus took it, a received one keeps its bus
+    time stamp; the payload is copied at once (the sender may reuse its message object)."""
+
+    def __init__(self, writer: RecordingProcess, *, max_backlog: int = 20_000) -> None:
+        self.writer = writer
+        self._buf = bytearray()
+        self._count = 0  # frames in _buf
+        self.received = 0
+        self.sent = 0
+        self.max_backlog = max_backlog
+        self.forced = 0
+        self.peak_backlog = 0
+        self.batches = 0
+
+    def __call__(self, msg: can.Message, direction: str) -> None:
+        tx = direction == "tx"
+        flags = (
+            (_EXT if msg.is_extended_id else 0)
+            | (_FD if msg.is_fd else 0)
+            | (_BRS if msg.bitrate_switch else 0)
+            | (_ERR if msg.is_error_frame else 0)
+            | (_RTR if msg.is_remote_frame else 0)
+            | (_RX if msg.is_rx else 0)
+            | (_TX if tx else 0)
+        )
+        data = msg.data
+        self._buf += _FRAME.pack(0, time.time() if tx else msg.timestamp, msg.arbitration_id,
+                                 flags, len(data))  # fmt: skip
+        self._buf += data
+        self._count += 1
+        if tx:
+            self.sent += 1
+        else:
+            self.received += 1
+        if self._count > self.max_backlog:
+            self.forced += 1
+            self._ship(block=True)
+
+    @property
+    def backlog(self) -> int:
+        return self._count + (1 if self.writer.pending_bytes else 0)
+
+    def _ship(self, *, block: bool = False) -> None:
+        if self._count > self.peak_backlog:
+            self.peak_backlog = self._count
+        if self._buf:
+            self.batches += 1
+        self.writer.send(self._buf, block=block)
+        self._buf = bytearray()
+        self._count = 0
+
+    def drain(self, until: float, clock: Any = time.monotonic) -> int:
+        """Hand the frames queued so far to the writer (never blocks); returns how many."""
+        n = self._count
+        if n or self.writer.pending_bytes:
+            self._ship()
+        return n
+
+    def flush(self) -> None:
+        self._ship(block=True)
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "frames_received": self.received,
+            "frames_sent": self.sent,
+            "peak_backlog": self.peak_backlog,
+            "forced_writes": self.forced,
+            "batches": self.batches,
+            "writer": "child process",
+        }
+        result = self.writer.result
+        if result:
+            out["frames_recorded"] = result.get("frames_recorded")
+            out["messages_recorded"] = result.get("messages_recorded")
+            if result.get("writer") != "end of run":
+                out["writer_ended"] = result.get("writer")
+        return out
