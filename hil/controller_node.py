@@ -77,6 +77,7 @@ from hil.protocol.codec import (
     Protocol,
     Reason,
 )
+from hil.protocol.sync import CycleUnwrapper
 from hil.safe_stop import Ramp, load_config
 
 MODE_CST = 10  # CiA 402 cyclic synchronous torque (force) mode
@@ -193,6 +194,7 @@ class ControllerNode:
         self._c_dq_max = float(ex_msg.signal("c_dq").maximum)
         self._c_dq_rate_max = float(ex_msg.signal("c_dq_rate").maximum)
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
+        self._sync_cycles = CycleUnwrapper()  # a non-master: the master's SYNC counters
         self.ports: dict[int, LegPort] = {}
         self._feedback: dict[int, LegPort] = {}
         self._feedback_all: dict[int, tuple[int, list[LegPort]]] = {}  # fid -> (leg, ports)
@@ -419,7 +421,7 @@ class ControllerNode:
                 return  # classical EXCHANGE frames carry no command
         if fid == self._sync_id:
             if not self.sync_master:
-                self._on_sync(int(result.values["cycle_counter"]))
+                self._on_sync_counter(int(result.values["cycle_counter"]))
             return
         if fid == self._nmt_id:
             command = result.values["command"]
@@ -501,6 +503,22 @@ class ControllerNode:
                     self.cycle, leg, f"drive (of another node) left operation enabled: now {label}"
                 )
             )
+
+    def _on_sync_counter(self, counter: int) -> None:
+        """The master's SYNC (this node is not the master): its CiA 301 counter (1..240) is
+        unwrapped by counting wraps (:class:`hil.protocol.sync.CycleUnwrapper`); SYNCs lost in
+        between are cycles without a command; a repeat or an older SYNC is counted
+        (``stale_sync``) and ignored."""
+        sync = self._sync_cycles.update(counter)
+        if sync.stale:
+            self.rejections["stale_sync"] += 1
+            if len(self.rejected) < 1000:
+                self.rejected.append(
+                    f"SYNC counter {counter} (cycle {sync.cycle}) after cycle {self.cycle}: "
+                    "a repeat or an older SYNC, ignored"
+                )
+            return
+        self._on_sync(sync.cycle)
 
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle

@@ -38,6 +38,7 @@ from mcap.stream_reader import StreamReader
 
 from hil.errors import HilError
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
+from hil.protocol.sync import CycleUnwrapper
 from hil.record import McapRecorder
 
 FRAMES_TOPIC_SUFFIX = "/frames"
@@ -451,6 +452,7 @@ class _Feed:
         command_ids = _command_ids(protocol, fd)
         started = False
         stop_logged: bytes | None = None
+        sync_cycles = CycleUnwrapper()
         for _bus, msg in self.contents.frames:
             fid = msg.arbitration_id
             if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -489,9 +491,22 @@ class _Feed:
                 self.close_cycle()
                 if self.cycle < 0 and started:
                     self.ready = controller.network_ready()
-                counter = int(sync_codec.unpacker(bytearray(msg.data))[0]["cycle_counter"])
-                previous = self.cycle  # the 16-bit cycle counter wraps after 65536 cycles
-                cycle = counter if previous < 0 else previous + (counter - previous) % 65536
+                values, bad = sync_codec.unpacker(bytearray(msg.data))
+                if bad is not None:
+                    self.problems.append(
+                        f"a logged SYNC after cycle {self.cycle} has '{bad}' = {values[bad]} "
+                        "outside its DBC range: skipped"
+                    )
+                    continue
+                previous = self.cycle  # CiA 301's counter 1..240: unwrapped by counting wraps
+                sync = sync_cycles.update(int(values["cycle_counter"]))
+                if sync.stale:
+                    self.problems.append(
+                        f"the log has a stale SYNC (counter {int(values['cycle_counter'])}, "
+                        f"cycle {sync.cycle}) after cycle {previous}: skipped"
+                    )
+                    continue
+                cycle = sync.cycle
                 if self._stop_expected() and previous >= 0:
                     why = (
                         f"finished at cycle {self.finished_cycle}"

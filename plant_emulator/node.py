@@ -27,10 +27,11 @@ Watchdogs (CiA 402 0x6007 "abort connection" style), in operation enabled:
   error register generic | communication, reason 1;
 * ``drive.sync_timeout_periods`` consecutive periods without SYNC -> fault reaction, EMCY
   0x8100, reason 2. A period without SYNC is seen two ways: a SYNC whose cycle counter jumps
-  by more than 1 (the node first integrates each missing period with the state machine it
-  would have had, then handles the SYNC), or :meth:`EmulatorNode.idle_period`, which a
-  wall-clock supervisor calls when a period passed without SYNC. ``on_cycle`` is not called
-  for a period without SYNC;
+  by more than 1 (CiA 301's counter 1..240, unwrapped against the plant's period by
+  :func:`hil.protocol.sync.unwrap`: up to 120 ahead is a loss; the node first integrates each
+  missing period with the state machine it would have had, then handles the SYNC), or
+  :meth:`EmulatorNode.idle_period`, which a wall-clock supervisor calls when a period passed
+  without SYNC. ``on_cycle`` is not called for a period without SYNC;
 * a leg outside ``[stroke_min_m, stroke_max_m]`` -> fault reaction, EMCY 0x8612, reason 4.
 
 An EMCY goes out when the drive detects the event; its cycle field is that period (mod 256).
@@ -66,6 +67,7 @@ import numpy as np
 from hil.errors import EncodeError
 from hil.protocol.cia402 import EmcyCode, EmcyReason, ErrorRegister, State, statusword
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
+from hil.protocol.sync import first_cycle, unwrap
 from plant_emulator.brake import LegMode
 from plant_emulator.drive import DrivenPlant, FloatArray
 from plant_emulator.drive_state import RAMP_COMPLETE, RAMP_STATES, DriveStateMachine, Event
@@ -81,8 +83,6 @@ NMT_STOPPED = 0x04
 """CANopen heartbeat state 'stopped'."""
 MODE_CST = 10
 """CiA 402 mode 'cyclic synchronous torque/force'."""
-CYCLE_MODULO = 65536
-"""The SYNC cycle counter wraps here (16 bits in the DBC)."""
 
 TruthHook = Callable[[int, float, np.ndarray, np.ndarray], None]
 FeedbackFilter = Callable[[int, FloatArray, FloatArray], tuple[FloatArray, FloatArray]]
@@ -135,7 +135,7 @@ class EmulatorNode:
         self.heartbeat_due = heartbeat_due  # (leg, cycle) -> send the heartbeat now
         self.feedback_filter = feedback_filter
         self.on_cycle = on_cycle
-        self.cycle = -1  # cycle counter of the last SYNC handled
+        self.cycle = -1  # (unwrapped) cycle of the last SYNC handled
         self.sim_time_s = 0.0
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
         self._nmt_id = protocol.message(NMT).frame_id
@@ -222,7 +222,7 @@ class EmulatorNode:
             return
         values = result.values
         if frame_id == self._sync_id:
-            self._on_sync(int(values["cycle_counter"]))
+            self._on_sync(int(values["cycle_counter"]))  # 1..240 (range-checked by the decoder)
         else:
             self._pending[self._cmd_ids[frame_id]] = (
                 float(values["force_n"]),
@@ -256,14 +256,18 @@ class EmulatorNode:
             self.driven.command(self._force_cmd)
             self._heartbeats(NMT_STOPPED, self.sim_time_s)
 
-    def _on_sync(self, cycle: int) -> None:
+    def _on_sync(self, counter: int) -> None:
+        """A SYNC with CiA 301 counter ``counter`` (1..240): its cycle is unwrapped against the
+        period the plant is at (which idle periods advance too), by counting wraps
+        (:func:`hil.protocol.sync.unwrap`). A later SYNC first integrates each missing period;
+        a repeat or an older one (not a new cycle) is handled at the current period."""
         if self._next_period is None:
+            cycle = first_cycle(counter)  # the first SYNC heard: the counter's first turn
             self._next_period = cycle
         else:
-            missing = (cycle - self._next_period) % CYCLE_MODULO
-            if missing < CYCLE_MODULO // 2:  # else an old SYNC: handled at the current period
-                for _ in range(missing):
-                    self._run_period(None)
+            cycle = unwrap(counter, self._next_period - 1)
+            for _ in range(cycle - self._next_period):  # SYNCs lost (none for an old SYNC)
+                self._run_period(None)
         self.cycle = cycle
         self._run_period(cycle)
 
@@ -327,7 +331,7 @@ class EmulatorNode:
         if sync:
             self._feedback(cycle, lengths, rates)  # type: ignore[arg-type]
         if self.heartbeat_due is not None:
-            beat = cycle if sync else period % CYCLE_MODULO
+            beat = cycle if sync else period
             for leg in self.legs:
                 if self.heartbeat_due(leg, beat):  # type: ignore[arg-type]
                     self._heartbeat(leg, NMT_OPERATIONAL, self.sim_time_s)

@@ -142,7 +142,8 @@ def test_typed_encoders() -> None:
     ]
     results = [accept(decoder, frame) for frame in frames]
     sync, sync_fd, fb, fb_fd, cmd, xchg, unit, hb = results
-    assert (sync.name, sync["cycle_counter"], sync["alive_counter"]) == ("SYNC", 70_001 % 65536, 1)
+    # the CiA 301 counter: 70001 mod 240 + 1 = 162; the alive counter 70001 mod 16 = 1
+    assert (sync.name, sync["cycle_counter"], sync["alive_counter"]) == ("SYNC", 162, 1)
     assert (sync_fd.name, sync_fd.counter) == ("SYNC_FD", 5)
     assert fb.leg == 1 and fb["position_m"] == pytest.approx(3.1538, abs=5e-7)
     assert fb_fd.name == "FEEDBACK_FD_2" and frames[3].is_fd and frames[3].bitrate_switch

@@ -73,7 +73,7 @@ def test_sync_messages(db: cdb.Database) -> None:
     assert sync_fd.frame_id == min(fd_ids)  # wins arbitration among the FD profile's frames
     for message in (sync, sync_fd):
         counter = message.get_signal_by_name("cycle_counter")
-        assert (counter.length, counter.minimum, counter.maximum) == (16, 0, 65535)
+        assert (counter.start, counter.length, counter.minimum, counter.maximum) == (16, 8, 1, 240)
 
 
 def test_senders_and_receivers(db: cdb.Database) -> None:

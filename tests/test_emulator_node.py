@@ -313,6 +313,30 @@ def test_a_sync_gap_is_integrated_period_by_period(rig_factory: Any) -> None:
     assert rig.driven.plant.time_s == pytest.approx(10 * PERIOD_S)
 
 
+def test_a_sync_gap_across_the_counter_wrap_is_integrated_too(rig_factory: Any) -> None:
+    """The SYNC counter runs 1..240 (CiA 301): the drives count its wraps. One SYNC lost at the
+    wrap is one missing period; two lost across the next wrap trip the SYNC watchdog."""
+    rig = rig_factory()
+    rig.enable(rig.eq)  # SYNC 0..3
+    for _ in range(4, 240):  # up to SYNC 239 (counter 240)
+        rig.command(0x0F, rig.eq)
+        rig.sync()
+    rig.command(0x0F, rig.eq)
+    rig.sync(241)  # SYNC 240 (counter 1) lost: counter 2 is cycle 241, not an old SYNC
+    assert (rig.node.cycle, rig.node.period) == (241, 242)
+    assert rig.node.drive_states() == (S.OPERATION_ENABLED,) * 6
+    for _ in range(242, 479):  # up to SYNC 478 (counter 239)
+        rig.command(0x0F, rig.eq)
+        rig.sync()
+    assert rig.node.emcy_sent == []
+    rig.command(0x0F, rig.eq)
+    frames = rig.sync(481)  # SYNC 479 (counter 240) and 480 (counter 1) lost: trip at 480
+    assert (rig.node.cycle, rig.node.period) == (481, 482)
+    assert rig.node.emcy_sent == [(480, leg, 0x8100) for leg in LEGS]
+    assert all(e["cycle_counter"] == 480 % 256 for e in emcys(frames))
+    assert rig.driven.plant.time_s == pytest.approx(482 * PERIOD_S)
+
+
 def test_idle_periods_advance_the_plant_and_trip_the_sync_watchdog(rig_factory: Any) -> None:
     rig = rig_factory(heartbeat_due=lambda leg, cycle: cycle % 5 == 0 and leg == 1)
     rig.enable(rig.eq)  # up to SYNC 3

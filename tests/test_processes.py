@@ -15,6 +15,7 @@ from hil.lockstep import BusConfig, LoopConfig, run_lockstep
 from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
+from hil.protocol.sync import SYNC_COUNTER_OVERFLOW
 from hil.trajectory import HoldTrajectory, paper_trajectory
 
 DURATION_S = 0.25
@@ -86,9 +87,13 @@ def test_separate_loops_give_the_in_process_payloads(profile: str) -> None:
 
 @pytest.mark.parametrize("profile", ["fd-1M-8M", "classical-1M"])
 def test_controller_split_over_two_loops_gives_the_same_payloads(profile: str) -> None:
-    reference = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile)).frames
+    run = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile))
+    reference = run.frames
     frames, stats = _threaded(profile, [((1, 2, 3), True), ((4, 5, 6), False)])
     assert _from_first_sync(frames) == _from_first_sync(reference)
+    assert all(s.cycles == run.stats["sync_cycles"] for s in stats), [s.cycles for s in stats]
+    if profile == "fd-1M-8M":  # at 1 kHz the run crosses the SYNC counter's wrap (1..240):
+        assert run.stats["sync_cycles"] > SYNC_COUNTER_OVERFLOW  # the non-master counted it
     emu = next(s for s in stats if s.role == "emulator")
     assert emu.extra["missing_commands"] == {}
 

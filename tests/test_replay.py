@@ -31,7 +31,7 @@ DATA = Path(__file__).parent / "data"
 COMMITTED_LOG = DATA / "demo-fafs-0.2s.mcap"  # hil demo --duration-s 0.2 (fafs, fd-1M-8M)
 COMMITTED_LOG_MAX_BYTES = 700_000
 """Keeps the committed log small. Was 400 kB when a run was its trajectory only (201 cycles
-for 0.2 s); a run now also holds the enable handshake and the safe stop at the end (401 SYNC
+for 0.2 s); a run now also holds the enable handshake and the safe stop at the end (409 SYNC
 cycles for 0.2 s, ~620 kB), so the bound grew with it."""
 K_R_0 = 50000.0  # fafs default K_r_hat(0)
 

@@ -47,6 +47,7 @@ from hil.protocol.fastpath import (
     compile_unpacker,
 )
 from hil.protocol.layout import COUNTER_SIGNAL, MessageLayout, Number, message_layout
+from hil.protocol.sync import sync_counter
 
 DBC_NAME = "stewart_hil.dbc"
 
@@ -276,16 +277,17 @@ class Protocol:
     def encode_sync(self, cycle: int, *, fd: bool = False) -> can.Message:
         """SYNC (or SYNC_FD) of control cycle ``cycle`` >= 0.
 
-        The 16-bit cycle counter is ``cycle mod 65536`` and the alive counter ``cycle mod 16``.
+        The cycle counter is CiA 301's synchronous counter, ``cycle mod 240 + 1``
+        (:func:`hil.protocol.sync.sync_counter`), and the alive counter ``cycle mod 16``: the
+        frame repeats every 240 cycles (:func:`hil.protocol.sync.sync_sequence`).
         """
         codec, packer = self._typed_packer(SYNC_FD if fd else SYNC, None)
         if isinstance(cycle, bool) or not isinstance(cycle, int) or cycle < 0:
             raise EncodeError(
                 f"message {codec.layout.label()}: cycle {cycle!r} must be an int >= 0"
             )
-        layout = codec.layout  # both counters wrap at their DBC maximum + 1 (16 and 65536)
-        alive = cycle % (layout.signal(COUNTER_SIGNAL).raw_max + 1)
-        return codec.message(packer(alive, cycle % (layout.signal("cycle_counter").raw_max + 1)))
+        alive = cycle % (codec.layout.signal(COUNTER_SIGNAL).raw_max + 1)  # mod 16
+        return codec.message(packer(alive, sync_counter(cycle)))
 
     def encode_feedback(
         self,
