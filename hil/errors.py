@@ -22,3 +22,7 @@ class EncodeError(HilError, ValueError):
     Out-of-range commands are a programming or configuration error: they are refused, never
     saturated silently.
     """
+
+
+class KernelSyncError(HilError):
+    """The SYNC cannot be handed to the kernel's broadcast manager (not SocketCAN, refused)."""

@@ -114,7 +114,9 @@ run_vm() {
     log "caps: boot ${BOOT_TIMEOUT}s, whole run ${TOTAL_TIMEOUT}s; log: $OUT/vm.log"
 
     # vng needs its helpers (virtme-run, ...) on PATH. Its stdout must be a pipe (seen: output
-    # lost when redirected straight into a file), hence `| tee`. KVM hangs on these machines.
+    # lost when redirected straight into a file), hence `| tee`. KVM hangs on these machines
+    # (re-checked for issue #11: the guest stops right after the kernel's real-mode setup,
+    # "Probing EDD ... ok"; tools/vcan/README.md), so the VM runs under TCG.
     local start=$SECONDS
     export PATH="$VENV/bin:$PATH"
     # If this script is interrupted, take the VM (its own process group) down with it.
