@@ -80,6 +80,7 @@ from hil.protocol.codec import (
 )
 from hil.protocol.fastpath import Receiver
 from hil.protocol.layout import COUNTER_SIGNAL
+from hil.protocol.sync import CycleUnwrapper
 from hil.safe_stop import Ramp, load_config
 
 MODE_CST = 10  # CiA 402 cyclic synchronous torque (force) mode
@@ -228,6 +229,7 @@ class ControllerNode:
         self._c_dq_max = float(ex_msg.signal("c_dq").maximum)
         self._c_dq_rate_max = float(ex_msg.signal("c_dq_rate").maximum)
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
+        self._sync_cycles = CycleUnwrapper()  # a non-master: the master's SYNC counters
         self.ports: dict[int, LegPort] = {}
         self._feedback: dict[int, LegPort] = {}
         self._feedback_all: dict[int, tuple[int, list[LegPort]]] = {}  # fid -> (leg, ports)
@@ -256,6 +258,8 @@ class ControllerNode:
         self._own_feedback_ids = {
             protocol.message(fb_pattern.format(leg=leg)).frame_id: leg for leg in self.ports
         }
+        counter_start = protocol.message(ex_pattern.format(leg=1)).signal(COUNTER_SIGNAL).start
+        self._unit_counter_at = divmod(counter_start, 8)  # (byte, bit) of the alive counter
         self._own_unit_ids = frozenset(
             protocol.message(ex_pattern.format(leg=leg)).frame_id for leg in self.ports
         )
@@ -401,6 +405,14 @@ class ControllerNode:
     def _send(self, msg: can.Message) -> None:
         cycle = self.cycle
         msg.timestamp = (cycle if cycle > 0 else 0) * self.period_s
+        fid = msg.arbitration_id
+        if fid in self._own_unit_ids:
+            # our own unit frame comes back (a co-hosted neighbour's exchange): it must carry
+            # exactly this alive counter. A cycle this node skipped (a law that gave no force,
+            # a deadline) is then no counter gap, which would read as frames lost on the bus,
+            # while a replay or a copy of our frame is still refused as stale
+            byte, shift = self._unit_counter_at
+            self.decoder.expect(fid, (msg.data[byte] >> shift) & 0x0F)
         self.bus.send(msg)
 
     # --- start-up handshake ------------------------------------------------------------------
@@ -481,11 +493,6 @@ class ControllerNode:
                 return
             self.rejections["not_subscribed"] += 1
             return
-        if not msg.is_rx and fid in self._own_unit_ids:
-            # our own unit frame back (a co-hosted neighbour's exchange): its alive-counter
-            # gaps are the cycles this node chose not to send (a law that gave no force, a
-            # deadline), not frames the bus lost -- those the drives' watchdogs see
-            self.decoder.reset(fid)
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
             self.rejections[result.reason.value] += 1
@@ -498,7 +505,7 @@ class ControllerNode:
             return
         if fid == self._sync_id:
             if not self.sync_master:
-                self._on_sync(int(result.values["cycle_counter"]))
+                self._on_sync_counter(int(result.values["cycle_counter"]))
             return
         if fid == self._nmt_id:
             command = result.values["command"]
@@ -601,6 +608,22 @@ class ControllerNode:
                     self.cycle, leg, f"drive (of another node) left operation enabled: now {label}"
                 )
             )
+
+    def _on_sync_counter(self, counter: int) -> None:
+        """The master's SYNC (this node is not the master): its CiA 301 counter (1..240) is
+        unwrapped by counting wraps (:class:`hil.protocol.sync.CycleUnwrapper`); SYNCs lost in
+        between are cycles without a command; a repeat or an older SYNC is counted
+        (``stale_sync``) and ignored."""
+        sync = self._sync_cycles.update(counter)
+        if sync.stale:
+            self.rejections["stale_sync"] += 1
+            if len(self.rejected) < 1000:
+                self.rejected.append(
+                    f"SYNC counter {counter} (cycle {sync.cycle}) after cycle {self.cycle}: "
+                    "a repeat or an older SYNC, ignored"
+                )
+            return
+        self._on_sync(sync.cycle)
 
     def _on_sync(self, cycle: int) -> None:
         previous = self.cycle

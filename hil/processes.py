@@ -310,7 +310,9 @@ def _run_controller_loop(
         receive_own_messages=True,
         wall_clock=realtime,
     ) as raw:
-        probe = LatencyProbe(setup.protocol, fd=setup.profile.fd) if realtime else None
+        probe = (
+            LatencyProbe(setup.protocol, fd=setup.profile.fd, own_legs=legs) if realtime else None
+        )
         bus = GuardedBus(raw, "drop" if realtime else "retry", tap=Taps(probe, tap))
         node.bus = bus  # type: ignore[assignment]
         killed = cfg.kill_controller_at_cycle  # tests: the process dies there (no NMT stop)

@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import can
 
 from hil.protocol.codec import COMMAND, FEEDBACK, FEEDBACK_FD, SYNC, SYNC_FD, UNIT, Protocol
+from hil.protocol.layout import COUNTER_SIGNAL
 
 
 class Histogram:
@@ -122,13 +124,19 @@ class LatencyProbe:
     end of the run) adds the cycle's figures to the histograms. A leg without feedback or
     command in the cycle adds nothing for that leg (the node counts those misses itself)."""
 
-    def __init__(self, protocol: Protocol, *, fd: bool, legs: int = 6) -> None:
+    def __init__(
+        self, protocol: Protocol, *, fd: bool, own_legs: Sequence[int] = (1, 2, 3, 4, 5, 6)
+    ) -> None:
+        legs = 6
         fb = FEEDBACK_FD if fd else FEEDBACK
         cmd = UNIT if fd else COMMAND
         self._feedback = {protocol.message(fb.format(leg=i)).frame_id: i - 1 for i in range(1, 7)}
         self._command = {protocol.message(cmd.format(leg=i)).frame_id: i - 1 for i in range(1, 7)}
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
+        start = protocol.message(fb.format(leg=1)).signal(COUNTER_SIGNAL).start
+        self._counter_at = divmod(start, 8)  # (byte, bit) of the alive counter (E2E header)
         self._legs = legs
+        self._own = frozenset(leg - 1 for leg in own_legs)  # indexes of the legs hosted here
         self._fb_at = [math.nan] * legs
         self._cmd_at = [math.nan] * legs
         self._sync_at = math.nan
@@ -151,9 +159,10 @@ class LatencyProbe:
             if i is None:
                 return
         data = msg.data
-        if direction == "rx" and not msg.is_rx:
-            return  # our own frame back (receive_own_messages): stamped when it was sent
-        if len(data) < 2 or (data[1] & 0x0F) != self._counter:
+        if direction == "rx" and not feedback and i in self._own:
+            return  # our own command back (receive_own_messages): stamped when it was sent
+        byte, shift = self._counter_at
+        if len(data) <= byte or ((data[byte] >> shift) & 0x0F) != self._counter:
             self.frames_of_other_cycles += 1  # late (an older cycle's) or out of its cycle
             return
         if feedback:

@@ -15,6 +15,7 @@ from hil.lockstep import BusConfig, LoopConfig, run_lockstep
 from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
+from hil.protocol.sync import SYNC_COUNTER_OVERFLOW
 from hil.trajectory import HoldTrajectory, paper_trajectory
 
 DURATION_S = 0.25
@@ -86,9 +87,13 @@ def test_separate_loops_give_the_in_process_payloads(profile: str) -> None:
 
 @pytest.mark.parametrize("profile", ["fd-1M-8M", "classical-1M"])
 def test_controller_split_over_two_loops_gives_the_same_payloads(profile: str) -> None:
-    reference = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile)).frames
+    run = run_lockstep(LoopConfig(duration_s=DURATION_S, profile=profile))
+    reference = run.frames
     frames, stats = _threaded(profile, [((1, 2, 3), True), ((4, 5, 6), False)])
     assert _from_first_sync(frames) == _from_first_sync(reference)
+    assert all(s.cycles == run.stats["sync_cycles"] for s in stats), [s.cycles for s in stats]
+    if profile == "fd-1M-8M":  # at 1 kHz the run crosses the SYNC counter's wrap (1..240):
+        assert run.stats["sync_cycles"] > SYNC_COUNTER_OVERFLOW  # the non-master counted it
     emu = next(s for s in stats if s.role == "emulator")
     assert emu.extra["missing_commands"] == {}
 
@@ -181,6 +186,7 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     realtime emulator's drives count the missing SYNCs on their own clock and fault with an
     EMCY 0x8100 within drive.sync_timeout_periods (2) of the last SYNC, braking the legs."""
     from hil.protocol.cia402 import EmcyCode
+    from hil.protocol.sync import CycleUnwrapper
 
     channel = f"rt-kill-{uuid.uuid4().hex}"
     rate = 50.0
@@ -218,7 +224,9 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
     assert len(syncs) <= 40  # nothing after the "kill"
     decoder = proto.decoder()
     last_sync = syncs[-1].timestamp
-    last_cycle = decoder.decode(syncs[-1]).values["cycle_counter"]  # type: ignore[union-attr]
+    unwrapper = CycleUnwrapper()
+    for m in syncs:  # the SYNC counter (1..240) unwrapped: the last SYNC's cycle
+        last_cycle = unwrapper.update(int(m.data[2])).cycle
     emcy = [(emcy_ids[m.arbitration_id], m) for m in frames if m.arbitration_id in emcy_ids]
     life = master.extra["lifecycle"]
     if any(step["to"] == "stopping" for step in life):
@@ -235,6 +243,6 @@ def test_realtime_drives_fault_on_their_own_clock_when_the_master_dies() -> None
         # own clock (the EMCY's cycle field: the period the drive was in, mod 256) -- periods,
         # not wall time, so a loaded machine cannot make this fail; earlier only if a loaded
         # machine made the master skip SYNCs (overruns), which trips the same watchdog
-        periods = (int(decoded.values["cycle_counter"]) - int(last_cycle)) % 256  # type: ignore[union-attr]
+        periods = (int(decoded.values["cycle_counter"]) - last_cycle) % 256  # type: ignore[union-attr]
         assert periods <= 3 or overran, (periods, last_cycle)
         assert m.timestamp > last_sync or overran

@@ -86,7 +86,7 @@ def _msg(fid: int, t: float, *, rx: bool = True, counter: int = 0) -> can.Messag
 
 def test_latency_probe_measures_from_the_bus_time_stamps() -> None:
     proto = Protocol.load()
-    probe = LatencyProbe(proto, fd=True)
+    probe = LatencyProbe(proto, fd=True, own_legs=(1, 2, 3, 4, 5))
     fb = [proto.message(f"FEEDBACK_FD_{leg}").frame_id for leg in range(1, 7)]
     cmd = [proto.message(f"UNIT_{leg}").frame_id for leg in range(1, 7)]
     sync = 1000.0
@@ -130,7 +130,12 @@ def _frames(proto: Protocol, n: int) -> list[tuple[can.Message, str]]:
     out = []
     for k in range(n):
         fb = proto.encode_feedback(
-            1 + k % 6, position_m=3.2, velocity_m_s=0.001 * (k % 1000), status=0x37, counter=k % 16, fd=True
+            1 + k % 6,
+            position_m=3.2,
+            velocity_m_s=0.001 * (k % 1000),
+            status=0x37,
+            counter=k % 16,
+            fd=True,
         )
         fb.timestamp = 10.0 + k * 1e-4
         out.append((fb, "rx"))
@@ -395,15 +400,19 @@ def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
 
 def test_own_unit_frames_skipped_by_this_node_are_not_counter_jumps() -> None:
     """A node that sends no unit frame in a cycle (a deadline, a law that gave no force) sees
-    the gap in its own frames coming back; that is not a frame lost on the bus. The same gap
-    in a frame of another process's leg is."""
+    the gap in its own frames coming back; that is not a frame lost on the bus. Its own frame
+    replayed is still refused, and the same gap in a frame of another process's leg counts."""
     from hil.controller_node import ControllerNode
     from hil.controllers.base import make_leg_units
 
     setup = lockstep.prepare(LoopConfig(duration_s=0.01))
     units = make_leg_units("fafs", {}, period_s=setup.period_s)
     proto = setup.protocol
-    with can.Bus(interface="virtual", channel=f"echo-{uuid.uuid4().hex}") as bus:
+    channel = f"echo-{uuid.uuid4().hex}"
+    with (
+        can.Bus(interface="virtual", channel=channel, receive_own_messages=True) as bus,
+        can.Bus(interface="virtual", channel=channel) as other,
+    ):
         node = ControllerNode(
             {leg: units[leg - 1] for leg in (1, 2, 3)},
             setup.desired,
@@ -413,19 +422,21 @@ def test_own_unit_frames_skipped_by_this_node_are_not_counter_jumps() -> None:
             period_s=setup.period_s,
             force_limit_n=5e4,
         )
-        node.send_sync(0)
 
-        def unit(leg: int, counter: int, *, rx: bool) -> can.Message:
-            msg = proto.encode_unit_frame(
+        def unit(leg: int, counter: int) -> can.Message:
+            return proto.encode_unit_frame(
                 leg, force_n=0.0, controlword=6, mode=10, c_dq=0.0, c_dq_rate=0.0, counter=counter
             )
-            msg.is_rx = rx
-            return msg
 
         for counter in (0, 2, 5, 9):  # cycles 1, 3, 4, 6, 7, 8 not sent by this node
-            node.handle(unit(2, counter, rx=False))
+            node._send(unit(2, counter))
+            node.handle(bus.recv(timeout=1))  # our own frame back
         assert node.decoder.jumps_accepted == 0
         assert node.decoder.rejections.total() == 0
+        other.send(unit(2, 9))  # a copy of our last frame, replayed by another node
+        node.handle(bus.recv(timeout=1))
+        assert node.decoder.rejections.total() == 1  # stale
         for counter in (0, 2):  # leg 4 (a neighbour of leg 3) is hosted elsewhere
-            node.handle(unit(4, counter, rx=True))
+            other.send(unit(4, counter))
+            node.handle(bus.recv(timeout=1))
         assert node.decoder.jumps_accepted == 1 and node.decoder.lost_frames == 1
