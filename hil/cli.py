@@ -327,15 +327,26 @@ def _add_realtime_arguments(parser: argparse.ArgumentParser, *, flag_help: str) 
         metavar="LIST",
         help="with --realtime: pin the process to these CPUs, e.g. 1 or 0-1",
     )
+    parser.add_argument(
+        "--sync",
+        default="auto",
+        metavar="SOURCE",
+        help="with --realtime, the SYNC master: who times the SYNC, python (the loop), kernel "
+        "(SocketCAN's broadcast manager) or auto (default: kernel on socketcan, else python)",
+    )
 
 
 def _realtime_options(args: argparse.Namespace) -> object:
     from hil.realtime import RealtimeOptions, parse_cpu_list
 
-    if not args.realtime and (args.rt_priority is not None or args.cpu is not None):
-        raise ConfigError("--rt-priority and --cpu need --realtime")
+    if not args.realtime and (
+        args.rt_priority is not None or args.cpu is not None or args.sync != "auto"
+    ):
+        raise ConfigError("--rt-priority, --cpu and --sync need --realtime")
     cpus = parse_cpu_list(args.cpu) if args.cpu is not None else None
-    return RealtimeOptions(rt_priority=args.rt_priority, cpus=cpus, mlock=True)
+    return RealtimeOptions(
+        rt_priority=args.rt_priority, cpus=cpus, mlock=True, sync_source=args.sync
+    )
 
 
 def _add_record_argument(parser: argparse.ArgumentParser) -> None:

@@ -461,13 +461,23 @@ class ControllerNode:
 
     # --- SYNC master -------------------------------------------------------------------------
     def send_sync(self, cycle: int) -> None:
+        """Master: begin cycle ``cycle`` and send its SYNC."""
+        self.begin_cycle(cycle)
+        self._send(self.protocol.encode_sync(cycle, fd=self.fd))
+
+    def begin_cycle(self, cycle: int) -> None:
+        """Master: cycle ``cycle`` begins, its SYNC sent by :meth:`send_sync` or by the kernel
+        (:mod:`hil.kernel_sync`: the master then starts each cycle on its SYNC received)."""
         if not self.sync_master:
             raise ConfigError("send_sync: this controller node is not the SYNC master")
         self._commands_seen.setdefault(cycle, set())
         for old in [c for c in self._commands_seen if c < cycle - 2]:
             del self._commands_seen[old]  # bounded memory on a long realtime run
         self._on_sync(cycle)  # our own frames are not looped back to us
-        self._send(self.protocol.encode_sync(cycle, fd=self.fd))
+
+    @property
+    def sync_frame_id(self) -> int:
+        return self._sync_id
 
     def cycle_complete(self, cycle: int) -> bool:
         """True once every leg's command of ``cycle`` was sent or seen on the bus."""

@@ -44,9 +44,11 @@ from hil.lockstep import (
 from hil.realtime import (
     GcControl,
     RealtimeOptions,
+    kernel_sync_master,
     prepare_process,
     realtime_master,
     serve_realtime,
+    uses_kernel_sync,
     warm_up,
 )
 from hil.record import FrameRecorder, McapRecorder, record_truth
@@ -304,9 +306,13 @@ def _run_controller_loop(
     realtime: bool,
     opts: RealtimeOptions,
 ) -> None:
+    kernel_sync = sync_master and realtime and uses_kernel_sync(opts, cfg.bus.interface)
+    filters = node.can_filters()
+    if kernel_sync:  # the master hears its SYNC back from the kernel's broadcast manager
+        filters.append({"can_id": node.sync_frame_id, "can_mask": 0x7FF, "extended": False})
     with cfg.bus.open(
         fd=setup.profile.fd,
-        can_filters=node.can_filters(),
+        can_filters=filters,
         receive_own_messages=True,
         wall_clock=realtime,
     ) as raw:
@@ -321,15 +327,28 @@ def _run_controller_loop(
             deferred = tap if isinstance(tap, ProcessFrameRecorder) else None
             if deferred is not None:
                 deferred.flush()  # the start-up frames, before the first SYNC
-            stats.extra["realtime"] = realtime_master(
-                node,
-                bus,
-                setup.period_s,
-                killed_at=killed,
-                probe=probe,
-                recorder=deferred,
-                gc_control=GcControl(opts.gc_control),
-            )
+            if kernel_sync:
+                stats.extra["realtime"] = kernel_sync_master(
+                    node,
+                    bus,
+                    setup.period_s,
+                    setup.protocol,
+                    timeout_s=timeout_s,
+                    killed_at=killed,
+                    probe=probe,
+                    recorder=deferred,
+                    gc_control=GcControl(opts.gc_control),
+                )
+            else:
+                stats.extra["realtime"] = realtime_master(
+                    node,
+                    bus,
+                    setup.period_s,
+                    killed_at=killed,
+                    probe=probe,
+                    recorder=deferred,
+                    gc_control=GcControl(opts.gc_control),
+                )
             if killed is None:
                 node.stop_network()
         elif sync_master:

@@ -60,6 +60,10 @@ GC_EVERY = 50
 TIMER_SLACK_NS = 1000
 """The loop threads' timer slack (Linux default: 50 us), so a sleep ends when asked."""
 
+SYNC_SOURCES = ("auto", "python", "kernel")
+"""Who times the SYNC: the master's loop (python), SocketCAN's broadcast manager (kernel),
+or the kernel where the bus is SocketCAN and the loop elsewhere (auto)."""
+
 _PR_SET_TIMERSLACK = 29
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
@@ -75,9 +79,14 @@ class RealtimeOptions:
     gc_control: bool = True  # freeze after set-up, collect only in slack
     warm_up: bool = True  # a short lock-step run before the enable handshake
     integrate_in_slack: bool = True  # emulator: the plant's integration after the commands
-    defer_recording: bool = True  # MCAP frames written in the slack, not as they pass
+    defer_recording: bool = True  # MCAP frames written by a writer process, not as they pass
+    sync_source: str = "auto"  # "python", "kernel" (SocketCAN BCM) or "auto" (kernel there)
 
     def __post_init__(self) -> None:
+        if self.sync_source not in SYNC_SOURCES:
+            raise ConfigError(
+                f"--sync: value {self.sync_source!r} is not one of {', '.join(SYNC_SOURCES)}"
+            )
         if self.rt_priority is not None:
             lo = os.sched_get_priority_min(os.SCHED_FIFO)
             hi = os.sched_get_priority_max(os.SCHED_FIFO)
@@ -341,6 +350,164 @@ def realtime_master(
         "last_sync_late_us": last_late * 1e6,
         "legs": per_leg,
         "policy": "skip (an overrun skips the periods already past; no catch-up burst)",
+        "gc": gcc.summary(),
+    }
+    if probe is not None:
+        stats["latency"] = probe.summary()
+    if recorder is not None:
+        recorder.flush()
+    return stats
+
+
+def uses_kernel_sync(opts: RealtimeOptions, interface: str) -> bool:
+    """Whether a master with these options on this python-can interface hands its SYNC to
+    the kernel (refused at start where the interface is not SocketCAN)."""
+    if opts.sync_source == "kernel" and interface != "socketcan":
+        raise ConfigError(
+            f"--sync kernel: interface {interface!r} has no broadcast manager; it needs "
+            "--interface socketcan (or --sync python)"
+        )
+    return opts.sync_source == "kernel" or (
+        opts.sync_source == "auto" and interface == "socketcan"
+    )
+
+
+def kernel_sync_master(
+    node: ControllerNode,
+    bus: Any,
+    period_s: float,
+    protocol: Any,
+    *,
+    timeout_s: float,
+    killed_at: int | None = None,
+    probe: LatencyProbe | None = None,
+    recorder: ProcessFrameRecorder | None = None,
+    gc_control: GcControl | None = None,
+) -> dict[str, Any]:
+    """The SYNC from the kernel (:func:`hil.kernel_sync.start_kernel_sync`): SocketCAN's
+    broadcast manager sends the precomputed SYNC sequence on its own timer, and the master
+    starts each cycle on its SYNC received back from the bus (the cycle number from the CiA 301
+    counter, unwrapped). The statistics are those of :func:`realtime_master`, with the SYNC's
+    times the kernel's receive time stamps: the interval jitter is the kernel's; the lateness
+    is how long after its SYNC the master began the cycle; a cycle begun a period or more late
+    is an overrun (counted; the drives had the SYNC on time and wait for the command)."""
+    from hil.errors import HilError
+    from hil.kernel_sync import start_kernel_sync
+    from hil.protocol.sync import CycleUnwrapper
+
+    sync_id = node.sync_frame_id
+    decoder = protocol.decoder()
+    unwrapper = CycleUnwrapper()
+    lateness = Histogram()  # handling time minus the SYNC's kernel time stamp
+    interval = Histogram()  # |SYNC interval - period|, kernel time stamps
+    compute = Histogram()
+    cycle_span = Histogram()
+    overruns = skipped = incomplete = rejected = 0
+    prev: tuple[int, float] | None = None
+    first: tuple[int, float] | None = None
+    last_late = math.nan
+    gcc = gc_control if gc_control is not None else GcControl(False)
+    n = node.max_cycles if killed_at is None else min(node.max_cycles, killed_at)
+    monotonic, perf = time.monotonic, time.perf_counter
+    k = -1
+    busy = 0.0
+    began = 0.0
+    done = True
+    gcc.start()
+    set_timer_slack()
+    kernel = start_kernel_sync(bus, protocol, node.fd, period_s)
+    try:
+        heard = monotonic()
+        while not node.finished:
+            msg = bus.recv(timeout=max(2 * period_s, 0.01))
+            now = monotonic()
+            if msg is None:
+                if now - heard > timeout_s:
+                    raise HilError(
+                        f"kernel SYNC: no SYNC received back for {timeout_s:g} s on "
+                        f"{kernel.where} (is the interface up?)"
+                    )
+                continue
+            if msg.arbitration_id != sync_id:
+                t = perf()
+                node.handle(msg)
+                busy += perf() - t
+                if not done and node.cycle_complete(k):
+                    done = True
+                    cycle_span.add((monotonic() - began) * 1e6)
+                    if recorder is not None:
+                        recorder.drain(math.inf)
+                    gcc.in_slack(k, began + period_s - SLACK_MARGIN_S)
+                continue
+            heard = now
+            result = decoder.decode(msg)
+            if not result.ok:
+                rejected += 1
+                continue
+            sync = unwrapper.update(int(result.values["cycle_counter"]))
+            if sync.stale:
+                rejected += 1
+                continue
+            if k >= 0:
+                if not node.cycle_complete(k):
+                    incomplete += 1
+                    t = perf()
+                    node.on_deadline()
+                    busy += perf() - t
+                compute.add(busy * 1e6)
+            k = sync.cycle
+            if k >= n:
+                break
+            stamp = msg.timestamp
+            late = time.time() - stamp
+            last_late = late
+            lateness.add(late * 1e6)
+            if late >= period_s:  # begun a period or more after its SYNC: an overrun
+                overruns += 1
+                node.note_overrun(k, int(late // period_s))
+            skipped += sync.lost  # SYNCs the kernel sent that this socket never received
+            if prev is not None:
+                interval.add(abs((stamp - prev[1]) / (k - prev[0]) - period_s) * 1e6)
+            prev = (k, stamp)
+            if first is None:
+                first = (k, stamp)
+            began = monotonic()
+            busy = 0.0
+            done = False
+            node.begin_cycle(k)
+            if probe is not None:
+                probe.begin(k, stamp)
+    finally:
+        kernel.stop()
+        gcc.stop()
+    total = lateness.count
+    slope = period_s
+    if first is not None and prev is not None and prev[0] > first[0]:
+        slope = (prev[1] - first[1]) / (prev[0] - first[0])
+    stats: dict[str, Any] = {
+        "period_us": period_s * 1e6,
+        "sync_source": "kernel (SocketCAN broadcast manager, 240 precomputed frames)",
+        "cycles_run": total,
+        "sync_lateness_us": lateness.summary(),
+        "interval_jitter_us": interval.summary(),
+        "compute_us": compute.summary(),
+        "cycle_span_us": cycle_span.summary(),
+        "overruns": overruns,
+        "cycles_skipped": skipped,
+        "deadline_misses": incomplete,
+        "deadline_miss_fraction": incomplete / total if total else 0.0,
+        "period_error_ppm": (slope / period_s - 1.0) * 1e6,
+        "last_sync_late_us": last_late * 1e6,
+        "sync_frames_rejected": rejected,
+        "legs": {
+            leg: {
+                "feedback_missing": p.stats.feedback_missing,
+                "cycles_missed": p.stats.cycles_missed,
+                "neighbour_stale": p.stats.neighbour_stale,
+            }
+            for leg, p in node.ports.items()
+        },
+        "policy": "the kernel keeps the rate; a cycle begun a period late is an overrun",
         "gc": gcc.summary(),
     }
     if probe is not None:

@@ -27,6 +27,7 @@ from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.processes import ProcessStats, run_controller, serve_emulator
 from hil.protocol.codec import Protocol
 from hil.protocol.sync import CycleUnwrapper
+from hil.realtime import RealtimeOptions
 from hil.trajectory import HoldTrajectory, paper_trajectory
 from hil.transmit import GuardedBus, TransmitError
 
@@ -174,10 +175,9 @@ def test_split_controller_in_lockstep_equals_the_in_process_run(
     assert emulator["extra"]["missing_commands"] == {}
 
 
-def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> None:
-    cycles = int(REALTIME_HZ * 2)
+def _hold_config(vcan_channel: str, cycles: int) -> LoopConfig:
     # gentle PID gains holding the start pose: stable with a 50 ms zero-order hold
-    cfg = LoopConfig(
+    return LoopConfig(
         duration_s=(cycles - 1) / REALTIME_HZ,
         rate_hz=REALTIME_HZ,
         bus=BusConfig("socketcan", vcan_channel),
@@ -187,36 +187,91 @@ def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> Non
         # these gentle gains sag a few cm before the integral builds up: not this test's subject
         monitor={"tracking": {"limit_m": 0.2}},
     )
-    stats = _forked(
-        [
-            (serve_emulator, {"timeout_s": TIMEOUT_S}),
-            (run_controller, {"realtime": True, "timeout_s": TIMEOUT_S}),
-        ],
-        cfg,
-    )
-    master = next(s for s in stats if "master" in s["role"])
-    rt = master["extra"]["realtime"]
-    period_us = 1e6 / REALTIME_HZ
-    # every SYNC cycle (handshake, trajectory, stop) either ran or was skipped by the
-    # documented overrun policy, and counted
-    assert rt["cycles_run"] + rt["cycles_skipped"] == master["cycles"]
+
+
+def _ends_normally_or_names_its_trip(master: dict[str, Any], cycles: int) -> None:
     life = master["extra"]["lifecycle"]
     assert life[-1]["to"] in ("inactive", "fault")
     if life[-1]["to"] == "inactive":  # the whole trajectory, then the normal stop
         assert life[0]["to"] == "active" and life[-2]["reason"] == "end of run"
         assert master["cycles"] > cycles
-    else:  # overruns on a loaded machine: skipped SYNCs trip a check (counter jumps, missing
-        # feedback, overruns) or the drives' SYNC watchdog: stopped with the reason logged
+    else:  # a loaded machine: late cycles trip a check (missing feedback, overruns) or the
+        # drives' SYNC watchdog: stopped with the reason logged
         stop = next(t for t in life if t["to"] == "stopping")
         assert stop["reason"].split(":")[0] in MONITOR_CHECKS, stop
+
+
+def test_kernel_sync_run_sends_the_python_masters_frames_and_counts_consistently(
+    vcan_channel: str, tap: Tap
+) -> None:
+    """`run_controller(realtime=True)` on SocketCAN hands the SYNC to the kernel (the default,
+    `--sync auto`): the SYNC frames on the bus are, in order, byte for byte the Python master's
+    (`encode_sync(k)`, k = 0, 1, ...), their intervals come from the kernel's time stamps, and
+    every SYNC the master began a cycle on is counted; late ones are overruns."""
+    cycles = int(REALTIME_HZ * 2)
+    cfg = _hold_config(vcan_channel, cycles)
+    stats = _forked(
+        [
+            (serve_emulator, {"timeout_s": TIMEOUT_S, "realtime": True}),
+            (run_controller, {"realtime": True, "timeout_s": TIMEOUT_S}),
+        ],
+        cfg,
+        started=tap.start,
+    )
+    frames = tap.stop()
+    master = next(s for s in stats if "master" in s["role"])
+    rt = master["extra"]["realtime"]
+    assert rt["sync_source"].startswith("kernel")
+    proto = Protocol.load()
+    sync_id = proto.message("SYNC_FD").frame_id
+    syncs = frames.get(sync_id, [])
+    # the kernel stops when the run ends: at least every cycle the master ran, all in order
+    assert len(syncs) >= master["cycles"]
+    assert syncs == [bytes(proto.encode_sync(k, fd=True).data) for k in range(len(syncs))]
+    assert rt["cycles_run"] + rt["cycles_skipped"] == master["cycles"]
+    assert rt["cycles_skipped"] == 0  # a local socket with a large buffer loses no SYNC
     assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
-    # absolute deadlines: the SYNCs are late by less than one period (else they would have
-    # been skipped) and the loop ends on its schedule, with no accumulated drift
-    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"]
-    if rt["last_sync_late_us"] >= period_us:
-        assert rt["overruns"] > 0  # the final SYNC is always sent, even when late: counted
-    else:
-        assert rt["sync_lateness_us"]["max"] < period_us
+    assert rt["interval_jitter_us"]["n"] == rt["cycles_run"] - 1
+    period_us = 1e6 / REALTIME_HZ
+    assert (rt["overruns"] == 0) == (rt["sync_lateness_us"]["max"] < period_us)
+    assert rt["sync_frames_rejected"] == 0
+    _ends_normally_or_names_its_trip(master, cycles)
+    print("kernel SYNC statistics:", {k: v for k, v in rt.items() if k != "latency"})
+
+
+def test_realtime_run_keeps_its_rate_and_counts_misses(vcan_channel: str) -> None:
+    """The Python master's own timing (`--sync python`): absolute deadlines, skip on
+    overrun."""
+    cycles = int(REALTIME_HZ * 2)
+    cfg = _hold_config(vcan_channel, cycles)
+    stats = _forked(
+        [
+            (serve_emulator, {"timeout_s": TIMEOUT_S}),
+            (
+                run_controller,
+                {
+                    "realtime": True,
+                    "timeout_s": TIMEOUT_S,
+                    "options": RealtimeOptions(sync_source="python"),
+                },
+            ),
+        ],
+        cfg,
+    )
+    master = next(s for s in stats if "master" in s["role"])
+    rt = master["extra"]["realtime"]
+    assert rt["sync_source"].startswith("python")
+    period_us = 1e6 / REALTIME_HZ
+    # every SYNC (handshake, trajectory, stop) is a cycle run; an overrun skips periods,
+    # never SYNC counter values
+    assert rt["cycles_run"] == master["cycles"]
+    assert (rt["overruns"] == 0) == (rt["cycles_skipped"] == 0)
+    _ends_normally_or_names_its_trip(master, cycles)
+    assert 0 <= rt["deadline_misses"] <= rt["cycles_run"]
+    # absolute deadlines: every SYNC goes out less than a period after its deadline (the time
+    # base slips past skipped periods), and without overruns there is no accumulated drift
+    assert 0 <= rt["sync_lateness_us"]["p50"] <= rt["sync_lateness_us"]["max"] < period_us
+    if rt["overruns"] == 0:
         assert abs(rt["period_error_ppm"]) <= 2e6 / (cycles - 1)
     for leg in rt["legs"].values():
         assert leg["cycles_missed"] >= 0 and leg["feedback_missing"] >= 0
