@@ -7,6 +7,7 @@ Run: ``make bench-realtime`` (``python -m benchmarks.realtime_bench``). Options:
 * ``--load`` also each rate with one CPU kept busy by a background process
   (``python3 -c 'while True: pass'``, started by the benchmark, ``--load-procs N`` of them);
 * ``--rt-priority N`` / ``--cpu LIST``: the runs' SCHED_FIFO priority and affinity;
+* ``--emulator thread|process``: where the emulator runs (``hil demo --realtime --emulator``);
 * ``--levers``: at the first rate, idle, the run with each hygiene lever switched off in turn
   (GC control, warm-up, the deferred MCAP writer, the plant's integration in slack, sleeping
   instead of spinning before the SYNC), against all levers on.
@@ -67,7 +68,13 @@ def _one(rate: float, out: Path, opts: dict[str, Any], off: str | None) -> dict[
     import io
 
     with contextlib.redirect_stdout(io.StringIO()):
-        result = run_demo(LoopConfig(rate_hz=rate), out, plots=False, realtime=options)
+        result = run_demo(
+            LoopConfig(rate_hz=rate),
+            out,
+            plots=False,
+            realtime=options,
+            emulator=opts.get("emulator", "thread"),
+        )
     return {"table": result["table"], "stats": result["stats"]}
 
 
@@ -151,6 +158,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rt-priority", type=int, default=None)
     parser.add_argument("--cpu", default=None)
     parser.add_argument("--levers", action="store_true")
+    parser.add_argument("--emulator", choices=("thread", "process"), default="thread")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-rate", type=float, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-opts", default="{}", help=argparse.SUPPRESS)
@@ -161,12 +169,13 @@ def main(argv: list[str] | None = None) -> None:
     from hil.realtime import parse_cpu_list
 
     rates = [float(r) for r in args.rates.split(",")]
-    opts: dict[str, Any] = {"rt_priority": args.rt_priority}
+    opts: dict[str, Any] = {"rt_priority": args.rt_priority, "emulator": args.emulator}
     if args.cpu:
         opts["cpus"] = list(parse_cpu_list(args.cpu))
     print(
         f"Realtime demo (fafs, paper trajectory 6 s, fd-1M-8M, MCAP recorded), {os.cpu_count()} "
-        f"CPUs, rt-priority {args.rt_priority}, cpu {args.cpu or 'any'}"
+        f"CPUs, rt-priority {args.rt_priority}, cpu {args.cpu or 'any'}, emulator in a "
+        f"{args.emulator}"
     )
     refs = {rate: _spawn("lockstep", rate, opts).get("table", {}) for rate in rates}
     conditions = [("idle", 0)]

@@ -241,6 +241,13 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
         flag_help="wall-clock time at the profile's rate (emulator in a thread of this "
         "process); adds the realtime statistics and latency.png",
     )
+    parser.add_argument(
+        "--emulator",
+        choices=("thread", "process"),
+        default="thread",
+        help="with --realtime: the emulator in a thread of this process (default) or in a "
+        "child process (its own interpreter, on a socket pair)",
+    )
     _add_loop_arguments(parser)
     _add_arm_argument(parser)
 
@@ -257,6 +264,7 @@ def _run_demo(args: argparse.Namespace) -> int:
         Path(args.out),
         plots=not args.no_plots,
         realtime=options if args.realtime else None,  # type: ignore[arg-type]
+        emulator=args.emulator,
     )
     if args.realtime and out["stats"].get("phase") != "inactive":
         trips = out["stats"].get("monitor_trips") or ["never became active"]

@@ -26,12 +26,13 @@ def run_demo(
     *,
     plots: bool = True,
     realtime: RealtimeOptions | None = None,
+    emulator: str = "thread",
 ) -> dict[str, Any]:
     """Run, then write results.json, the MCAP log, the figures and a summary; returns figures.
 
-    ``realtime``: run in wall-clock time (:func:`hil.realtime_run.run_realtime`) instead of
-    lock-step; stats.json then holds the realtime statistics and ``latency.png`` the cycle
-    latency histograms."""
+    ``realtime``: run in wall-clock time (:func:`hil.realtime_run.run_realtime`, the emulator
+    in a ``"thread"`` or a child ``"process"``) instead of lock-step; stats.json then holds the
+    realtime statistics and ``latency.png`` the cycle latency histograms."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.record_path is None:
         cfg.record_path = out_dir / "run.mcap"
@@ -40,7 +41,7 @@ def run_demo(
         result: RunResult | RealtimeResult = run_lockstep(cfg)
         profile = result.profile
     else:
-        result = run_realtime(cfg, realtime)
+        result = run_realtime(cfg, realtime, emulator=emulator)
         profile = prepare(cfg).profile
     wall_run = time.perf_counter() - t0
     name = cfg.controller

@@ -165,6 +165,10 @@ class BusConfig:
             can_filters = None
         if self.interface == "virtual":
             return OrderedVirtualBus(channel=channel, can_filters=can_filters, **kwargs)
+        if self.interface == "socketpair":  # the realtime demo's emulator child process
+            from hil.pair_bus import PairBus
+
+            return PairBus(channel, can_filters=can_filters, **kwargs)
         return can.Bus(interface=self.interface, channel=channel, can_filters=can_filters, **kwargs)
 
 

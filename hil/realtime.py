@@ -40,6 +40,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
+import logging
 import math
 import os
 import sys
@@ -81,6 +82,7 @@ class RealtimeOptions:
     integrate_in_slack: bool = True  # emulator: the plant's integration after the commands
     defer_recording: bool = True  # MCAP frames written by a writer process, not as they pass
     sync_source: str = "auto"  # "python", "kernel" (SocketCAN BCM) or "auto" (kernel there)
+    switch_interval_s: float | None = None  # the GIL's switch interval; None: Python's 5 ms
 
     def __post_init__(self) -> None:
         if self.sync_source not in SYNC_SOURCES:
@@ -167,6 +169,9 @@ def prepare_process(opts: RealtimeOptions, say: Callable[[str], None]) -> dict[s
                 "memlock limit); pages may be swapped out"
             )
     applied["timer_slack_ns"] = TIMER_SLACK_NS if set_timer_slack() else None
+    if opts.switch_interval_s is not None:
+        sys.setswitchinterval(opts.switch_interval_s)
+    applied["switch_interval_s"] = sys.getswitchinterval()
     return applied
 
 
@@ -588,25 +593,31 @@ def serve_realtime(
 
 def warm_up(cfg: Any, *, duration_s: float = 0.15) -> float:
     """Run the configuration's loop in lock-step for ``duration_s`` on a private virtual bus,
-    without recording or faults: every code path of both participants (NMT, the enable
-    handshake, the law, the safe stop and the braked legs) runs a few hundred times before the
-    real run's first SYNC. Returns the wall time it took, s."""
+    without recording or faults, then 0.1 s with a drive fault: every code path of both
+    participants (NMT, the enable handshake, the law, the safe stop, the braked legs, an EMCY
+    and the fault reaction) runs before the real run's first SYNC. Returns the wall time, s."""
     from dataclasses import replace
 
     from hil.lockstep import BusConfig, run_lockstep
 
     t = time.perf_counter()
-    run_lockstep(
-        replace(
-            cfg,
-            duration_s=min(duration_s, cfg.duration_s),
-            bus=BusConfig("virtual", None),
-            record_path=None,
-            faults=None,
-            kill_controller_at_cycle=None,
-            frame_loss=0.0,
-        )
+    quiet = replace(
+        cfg,
+        duration_s=min(duration_s, cfg.duration_s),
+        bus=BusConfig("virtual", None),
+        record_path=None,
+        faults=None,
+        kill_controller_at_cycle=None,
+        frame_loss=0.0,
     )
+    # and once with a drive fault: the EMCY, the fault reaction's ramp, the trip
+    fault = {"seed": 0, "fault": [{"kind": "drive_fault", "leg": 1, "cycle": 30, "code": "sensor"}]}
+    logging.disable(logging.CRITICAL)  # the rehearsal's lifecycle is not the run's
+    try:
+        run_lockstep(quiet)
+        run_lockstep(replace(quiet, duration_s=min(0.1, quiet.duration_s), faults=fault))
+    finally:
+        logging.disable(logging.NOTSET)
     return time.perf_counter() - t
 
 

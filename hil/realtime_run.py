@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.errors import ConfigError, HilError
 from hil.lockstep import BusConfig, LoopConfig, RunLogger, prepare
 from hil.processes import ProcessStats, run_controller, serve_emulator
 from hil.realtime import RealtimeOptions, prepare_process, warm_up
@@ -59,11 +60,17 @@ def run_realtime(
     opts: RealtimeOptions | None = None,
     *,
     timeout_s: float = 10.0,
+    emulator: str = "thread",
     say: Callable[[str], None] = _say,
 ) -> RealtimeResult:
-    """Run ``cfg`` in wall-clock time (controller here, emulator in a thread); the same log
-    and Table 2 inputs as :func:`hil.lockstep.run_lockstep`, plus the realtime statistics."""
+    """Run ``cfg`` in wall-clock time (the controller here, the emulator in a child process
+    or a thread); the same log and Table 2 inputs as :func:`hil.lockstep.run_lockstep`, plus
+    the realtime statistics."""
+    if emulator not in EMULATOR_PLACES:
+        raise ConfigError(f"--emulator: value {emulator!r} is not one of {EMULATOR_PLACES}")
     opts = opts if opts is not None else RealtimeOptions()
+    if emulator == "process" and cfg.bus.interface == "virtual" and cfg.bus.channel is None:
+        return _run_with_child(cfg, opts, timeout_s=timeout_s, say=say)
     setup = prepare(cfg)
     bus = cfg.bus
     if bus.channel is None:  # both participants on one fresh virtual channel
@@ -82,12 +89,12 @@ def run_realtime(
     applied = prepare_process(opts, say)  # before the thread: it inherits policy, affinity
     warm_s = warm_up(cfg) if opts.warm_up else 0.0
     inner = replace(opts, rt_priority=None, cpus=None, mlock=False, warm_up=False)  # applied
-    emulator: list[ProcessStats] = []
+    emulator_stats: list[ProcessStats] = []
     failure: list[BaseException] = []
 
     def emulate() -> None:
         try:
-            emulator.append(
+            emulator_stats.append(
                 serve_emulator(
                     replace(cfg, bus=bus, record_path=None),
                     timeout_s=timeout_s,
@@ -117,13 +124,27 @@ def run_realtime(
         thread.join(EMULATOR_JOIN_S)
     if failure:
         raise failure[0]
-    emu = emulator[0] if emulator else None
+    emu = emulator_stats[0] if emulator_stats else None
+    return _result(cfg, setup, logger, controller, emu, applied,
+                   warm_s, "emulator thread + controller in one process")  # fmt: skip
+
+
+def _result(
+    cfg: LoopConfig,
+    setup: Any,
+    logger: RunLogger,
+    controller: ProcessStats,
+    emu: ProcessStats | None,
+    applied: dict[str, Any],
+    warm_s: float,
+    composition: str,
+) -> RealtimeResult:
     active = controller.extra.get("active_cycle")
     plant_params = setup.plant_params if setup.plant_params is not None else setup.params
     log, replica_spread = logger.build(active, plant_params)
     rt = dict(controller.extra.get("realtime", {}))
     stats: dict[str, Any] = {
-        "mode": "realtime (wall clock; emulator thread + controller in one process)",
+        "mode": f"realtime (wall clock; {composition})",
         "cycles": len(log.t_s),
         "sync_cycles": controller.cycles,
         "trajectory_cycles": setup.cycles,
@@ -146,3 +167,108 @@ def run_realtime(
     if replica_spread is not None:
         stats["estimate_replica_spread_rel"] = replica_spread
     return RealtimeResult(cfg, log, stats, controller, emu)
+
+
+EMULATOR_PLACES = ("process", "thread")
+
+
+def _emulator_child(
+    sock: Any, channel: str, cfg: LoopConfig, opts: RealtimeOptions, out: Any, timeout_s: float
+) -> None:
+    """The emulator's child process: serve the drives on the socket pair, then send back the
+    statistics and the plant's pose at every SYNC (with its wall time)."""
+    import signal
+
+    from hil.pair_bus import register
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent ends the run (NMT stop)
+    register(channel, sock)
+    truth: list[tuple[int, float, float, list[float]]] = []
+
+    def on_truth(cycle: int, t_s: float, pose: np.ndarray, force: np.ndarray) -> None:
+        truth.append((cycle, t_s, time.time(), pose.tolist()))
+
+    try:
+        stats = serve_emulator(
+            replace(cfg, bus=BusConfig("socketpair", channel), record_path=None),
+            timeout_s=timeout_s,
+            realtime=True,
+            options=opts,
+            on_truth=on_truth,
+        )
+        out.send(("ok", stats, truth))
+    except BaseException as exc:  # reported by the parent
+        out.send(("error", f"{type(exc).__name__}: {exc}", truth))
+
+
+def _run_with_child(
+    cfg: LoopConfig, opts: RealtimeOptions, *, timeout_s: float, say: Callable[[str], None]
+) -> RealtimeResult:
+    """The emulator in a child process (its own interpreter and GIL, on the other core), on a
+    socket pair (:mod:`hil.pair_bus`); the controller and SYNC master here."""
+    import multiprocessing
+
+    from hil.pair_bus import register, socket_pair
+
+    setup = prepare(cfg)
+    logger = RunLogger(setup)
+    channel = f"stewart-hil-pair-{uuid.uuid4().hex[:12]}"
+    ours, theirs = socket_pair()
+    register(channel, ours)
+    applied = prepare_process(opts, say)  # the child inherits the policy (fork+exec)
+    ctx = multiprocessing.get_context("spawn")
+    result_in, result_out = ctx.Pipe(duplex=False)
+    child_opts = replace(opts, cpus=None, rt_priority=None)  # inherited; warm-up its own
+    child = ctx.Process(
+        target=_emulator_child,
+        args=(theirs, channel, cfg, child_opts, result_out, timeout_s),
+        name="emulator",
+    )
+    child.start()
+    theirs.close()
+    result_out.close()
+    warm_s = warm_up(cfg) if opts.warm_up else 0.0
+    inner = replace(opts, rt_priority=None, cpus=None, mlock=False, warm_up=False)
+    truth_at: list[tuple[float, list[float]]] = []
+
+    def write_truth(recorder: Any) -> None:
+        for stamp, pose in truth_at:
+            record_truth(recorder, stamp, np.asarray(pose))
+
+    def collect() -> tuple[str, Any, list[Any]]:
+        if not result_in.poll(timeout_s + EMULATOR_JOIN_S):
+            raise HilError("realtime demo: the emulator process sent no result")
+        return result_in.recv()  # type: ignore[no-any-return]
+
+    got: list[tuple[str, Any, list[Any]]] = []
+
+    def before_close(recorder: Any) -> None:
+        got.append(collect())  # the emulator has ended at the NMT stop: its truth
+        for _cycle, _t, stamp, pose in got[0][2]:
+            truth_at.append((stamp, pose))
+        write_truth(recorder)
+
+    try:
+        controller = run_controller(
+            replace(cfg, bus=BusConfig("socketpair", channel)),
+            timeout_s=timeout_s + 30.0,  # the child's start-up (imports, warm-up) included
+            realtime=True,
+            options=inner,
+            on_command=logger.on_command,
+            metadata={"composition": "realtime demo: emulator child process + controller"},
+            before_close=before_close if cfg.record_path is not None else None,
+            say=say,
+        )
+        if not got:
+            got.append(collect())
+    finally:
+        child.join(EMULATOR_JOIN_S)
+        if child.is_alive():
+            child.kill()
+    status, emu, truth = got[0]
+    if status != "ok":
+        raise HilError(f"realtime demo: the emulator process failed: {emu}")
+    for cycle, t_s, _stamp, pose in truth:
+        logger.on_truth(cycle, t_s, np.asarray(pose), np.zeros(6))
+    return _result(cfg, setup, logger, controller, emu, applied, warm_s,
+                   "emulator child process + controller")  # fmt: skip

@@ -62,6 +62,10 @@ def _writer_main(
     """The writer process: batches from ``conn`` into the MCAP file, counts back on ``done``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    with contextlib.suppress(OSError, AttributeError):  # never compete with the loop
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's FIFO
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))  # nor pinned to its CPUs
+        os.nice(5)
     from hil.protocol.codec import Protocol
     from hil.record import FrameRecorder, McapRecorder, record_truth
 

@@ -440,3 +440,50 @@ def test_own_unit_frames_skipped_by_this_node_are_not_counter_jumps() -> None:
             other.send(unit(4, counter))
             node.handle(bus.recv(timeout=1))
         assert node.decoder.jumps_accepted == 1 and node.decoder.lost_frames == 1
+
+
+def test_the_pair_bus_carries_frames_both_ways_and_goes_quiet_when_alone() -> None:
+    from hil.pair_bus import register, socket_pair
+
+    a, b = socket_pair()
+    register("pair-a", a)
+    register("pair-b", b)
+    one = BusConfig("socketpair", "pair-a").open(fd=True, receive_own_messages=True)
+    two = BusConfig("socketpair", "pair-b").open(fd=True)
+    proto = Protocol.load()
+    sent = proto.encode_sync(7, fd=True)
+    one.send(sent)
+    own = one.recv(timeout=1)
+    got = two.recv(timeout=1)
+    assert own is not None and not own.is_rx and bytes(own.data) == bytes(sent.data)
+    assert got is not None and got.is_rx and got.is_fd and got.bitrate_switch
+    assert bytes(got.data) == bytes(sent.data) and got.timestamp == own.timestamp
+    assert two.recv(timeout=0) is None
+    two.shutdown()
+    one.send(sent)  # nobody left on the bus: heard by none, counted, no error
+    assert one.recv(timeout=0.01) is not None  # our own copy still comes back
+    assert one.recv(timeout=0.01) is None
+    assert one.unheard == 1  # type: ignore[attr-defined]
+    one.shutdown()
+    with pytest.raises(can.CanInterfaceNotImplementedError, match="no socket registered"):
+        BusConfig("socketpair", "pair-a").open(fd=True)
+
+
+def test_the_emulator_in_a_child_process_runs_the_same_demo(tmp_path: Path) -> None:
+    """`hil demo --realtime --emulator process`: the drives in a child process on a socket
+    pair; the same outputs, and the log holds the child's truth."""
+    out = tmp_path / "rt"
+    done = _hil(
+        "demo", "--realtime", "--emulator", "process", "--out", str(out), "--rate-hz", "250",
+        "--duration-s", "1.2", "--no-plots",
+    )  # fmt: skip
+    assert done.returncode in (0, 1), done.stderr
+    stats = json.loads((out / "stats.json").read_text())
+    assert "child process" in stats["mode"]
+    assert stats["emulator_realtime"]["compute_per_sync_us"]["n"] >= 1
+    assert stats["realtime"]["cycles_run"] == stats["sync_cycles"]
+    log = read_log(out / "run.mcap")
+    assert log.error is None and len(log.frames) == stats["recording"]["frames_recorded"]
+    if done.returncode == 0:
+        assert stats["phase"] == "inactive"
+        assert json.loads((out / "results.json").read_text())["fafs"]["dq1"] > 0
