@@ -487,3 +487,81 @@ def test_the_emulator_in_a_child_process_runs_the_same_demo(tmp_path: Path) -> N
     if done.returncode == 0:
         assert stats["phase"] == "inactive"
         assert json.loads((out / "results.json").read_text())["fafs"]["dq1"] > 0
+
+
+def test_the_kernel_sync_master_starts_each_cycle_on_the_sync_it_hears(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The kernel-SYNC master's logic on python-can's virtual bus: a stand-in for the kernel's
+    broadcast manager sends the 240-frame SYNC sequence from a thread of its own; the master
+    begins a cycle on each SYNC it receives (the CiA 301 counter unwrapped across wraps), and
+    its statistics add up whatever the load did. (The real BCM: the SocketCAN tier.)"""
+    import threading
+    import time
+
+    import hil.kernel_sync as kernel_sync
+    import hil.processes as processes
+    from hil.processes import run_controller, serve_emulator
+    from hil.protocol.sync import sync_sequence
+
+    class FakeKernel:
+        def __init__(self, bus: Any, protocol: Protocol, fd: bool, period_s: float) -> None:
+            self.where = "a stand-in broadcast manager"
+            self._stop = threading.Event()
+            frames = sync_sequence(protocol, fd)
+            self._bus = can.Bus(interface="virtual", channel=channel, fd=fd)  # the run's
+            self.sent = 0
+
+            def run() -> None:
+                t0 = time.monotonic()
+                while not self._stop.is_set():
+                    self._bus.send(frames[self.sent % len(frames)])
+                    self.sent += 1
+                    time.sleep(max(0.0, t0 + self.sent * period_s - time.monotonic()))
+
+            self._thread = threading.Thread(target=run, daemon=True)
+            self._thread.start()
+
+        def stop(self) -> None:
+            self._stop.set()
+            self._thread.join(5)
+            self._bus.shutdown()
+
+    kernels: list[FakeKernel] = []
+
+    def start(bus: Any, protocol: Protocol, fd: bool, period_s: float) -> FakeKernel:
+        kernels.append(FakeKernel(bus, protocol, fd, period_s))
+        return kernels[-1]
+
+    monkeypatch.setattr(kernel_sync, "start_kernel_sync", start)
+    monkeypatch.setattr(processes, "uses_kernel_sync", lambda opts, interface: True)
+    channel = f"rt-kernel-{uuid.uuid4().hex}"
+    cfg = LoopConfig(duration_s=1.2, rate_hz=250, bus=BusConfig("virtual", channel))
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(cfg, timeout_s=20, realtime=True)
+        except BaseException as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=emulate)
+    t.start()
+    stats = run_controller(cfg, realtime=True, timeout_s=20)
+    t.join(60)
+    assert not errors, errors
+    rt = stats.extra["realtime"]
+    assert rt["sync_source"].startswith("kernel")
+    assert kernels and kernels[0]._stop.is_set()  # stopped at the end of the run
+    assert stats.cycles > 240  # across at least one wrap of the counter
+    assert rt["cycles_run"] + rt["cycles_skipped"] == stats.cycles
+    assert rt["sync_frames_rejected"] == 0
+    assert rt["interval_jitter_us"]["n"] == rt["cycles_run"] - 1
+    assert (rt["overruns"] == 0) == (rt["sync_lateness_us"]["max"] < 4000.0)
+    life = stats.extra["lifecycle"]
+    assert life[-1]["to"] in ("inactive", "fault")
+    if life[-1]["to"] == "inactive":
+        assert life[-2]["reason"] == "end of run"
+    else:
+        stop = next(x for x in life if x["to"] == "stopping")
+        assert stop["reason"].split(":")[0] in MONITOR_CHECKS, stop
