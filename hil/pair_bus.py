@@ -27,8 +27,9 @@ from typing import Any
 
 import can
 
+from hil.frame_bytes import frame_flags, frame_from
+
 _HEAD = struct.Struct("<dIB")  # time stamp, identifier, flags; the payload follows
-_EXT, _FD, _BRS, _ERR, _RTR = (1 << i for i in range(5))
 _PAIRS: dict[str, socket.socket] = {}
 
 
@@ -68,13 +69,7 @@ class PairBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         stamp = time.time()
-        flags = (
-            (_EXT if msg.is_extended_id else 0)
-            | (_FD if msg.is_fd else 0)
-            | (_BRS if msg.bitrate_switch else 0)
-            | (_ERR if msg.is_error_frame else 0)
-            | (_RTR if msg.is_remote_frame else 0)
-        )
+        flags = frame_flags(msg)
         try:
             self._sock.send(_HEAD.pack(stamp, msg.arbitration_id, flags) + bytes(msg.data))
         except (BrokenPipeError, ConnectionResetError):
@@ -82,17 +77,13 @@ class PairBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"{self.channel_info}: {exc}") from exc
         if self._own is not None:
-            own = can.Message(
-                timestamp=stamp,
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_fd=msg.is_fd,
-                bitrate_switch=msg.bitrate_switch,
-                is_error_frame=msg.is_error_frame,
-                is_remote_frame=msg.is_remote_frame,
+            own = frame_from(
+                stamp,
+                msg.arbitration_id,
+                flags,
+                bytearray(msg.data),
                 is_rx=False,
                 channel=self._channel,
-                data=bytearray(msg.data),
             )
             self._own.append(own)
 
@@ -118,21 +109,8 @@ class PairBus(can.BusABC):
             self.peer_gone = True
             return None, False
         stamp, fid, flags = _HEAD.unpack_from(data)
-        return (
-            can.Message(
-                timestamp=stamp,
-                arbitration_id=fid,
-                is_extended_id=bool(flags & _EXT),
-                is_fd=bool(flags & _FD),
-                bitrate_switch=bool(flags & _BRS),
-                is_error_frame=bool(flags & _ERR),
-                is_remote_frame=bool(flags & _RTR),
-                is_rx=True,
-                channel=self._channel,
-                data=data[_HEAD.size :],
-            ),
-            False,
-        )
+        msg = frame_from(stamp, fid, flags, data[_HEAD.size :], is_rx=True, channel=self._channel)
+        return msg, False
 
     def shutdown(self) -> None:
         super().shutdown()

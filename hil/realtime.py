@@ -229,6 +229,62 @@ def wait_until(deadline: float) -> None:
         time.sleep(left)
 
 
+class CycleStats:
+    """What both masters count per cycle, in fixed-size histograms (microseconds)."""
+
+    def __init__(self) -> None:
+        self.lateness = Histogram()  # SYNC time minus its deadline (or the kernel's stamp)
+        self.interval = Histogram()  # |SYNC interval - period|
+        self.compute = Histogram()  # time spent handling frames in a cycle
+        self.cycle_span = Histogram()  # SYNC to the cycle's completion (all commands out)
+        self.overruns = 0
+        self.skipped = 0
+        self.incomplete = 0
+        self.last_late = math.nan
+
+    def summary(
+        self,
+        node: ControllerNode,
+        period_s: float,
+        slope_s: float,
+        *,
+        source: str,
+        policy: str,
+        gc_control: GcControl,
+        probe: LatencyProbe | None,
+    ) -> dict[str, Any]:
+        cycles_run = self.lateness.count
+        total = cycles_run + self.skipped
+        stats: dict[str, Any] = {
+            "period_us": period_s * 1e6,
+            "sync_source": source,
+            "cycles_run": cycles_run,
+            "sync_lateness_us": self.lateness.summary(),
+            "interval_jitter_us": self.interval.summary(),
+            "compute_us": self.compute.summary(),
+            "cycle_span_us": self.cycle_span.summary(),
+            "overruns": self.overruns,
+            "cycles_skipped": self.skipped,
+            "deadline_misses": self.incomplete,
+            "deadline_miss_fraction": self.incomplete / total if total else 0.0,
+            "period_error_ppm": (slope_s / period_s - 1.0) * 1e6,
+            "last_sync_late_us": self.last_late * 1e6,
+            "legs": {
+                leg: {
+                    "feedback_missing": p.stats.feedback_missing,
+                    "cycles_missed": p.stats.cycles_missed,
+                    "neighbour_stale": p.stats.neighbour_stale,
+                }
+                for leg, p in node.ports.items()
+            },
+            "policy": policy,
+            "gc": gc_control.summary(),
+        }
+        if probe is not None:
+            stats["latency"] = probe.summary()
+        return stats
+
+
 def realtime_master(
     node: ControllerNode,
     bus: Any,
@@ -240,19 +296,12 @@ def realtime_master(
     gc_control: GcControl | None = None,
 ) -> dict[str, Any]:
     """Fixed-rate loop with absolute deadlines; returns the run's realtime statistics."""
-    lateness = Histogram()  # SYNC send time minus its deadline
-    interval = Histogram()  # |SYNC interval - period|
-    compute = Histogram()  # time spent handling frames in a cycle
-    cycle_span = Histogram()  # SYNC to the cycle's completion (all commands out)
-    overruns = 0
-    skipped = 0
-    incomplete = 0
+    c = CycleStats()
     # drift: least squares of SYNC time over cycle number, in running sums
     s_n = 0
     s_k = s_t = s_kk = s_kt = 0.0
     prev: tuple[int, float] | None = None
     first_t: float | None = None
-    last_late = math.nan
     gcc = gc_control if gc_control is not None else GcControl(False)
     gcc.start()
     set_timer_slack()
@@ -268,16 +317,16 @@ def realtime_master(
             late_by = now - deadline
             if late_by >= period_s:  # overrun: skip the periods already gone, never burst
                 missed = int(late_by // period_s)
-                overruns += 1
-                skipped += missed
+                c.overruns += 1
+                c.skipped += missed
                 node.note_overrun(k, missed)
                 t0 += missed * period_s  # the time base slips; the SYNC counter does not
                 deadline = t0 + k * period_s
                 late_by = now - deadline
-            lateness.add(late_by * 1e6)
-            last_late = late_by
+            c.lateness.add(late_by * 1e6)
+            c.last_late = late_by
             if prev is not None:
-                interval.add(abs((now - prev[1]) / (k - prev[0]) - period_s) * 1e6)
+                c.interval.add(abs((now - prev[1]) / (k - prev[0]) - period_s) * 1e6)
             prev = (k, now)
             if first_t is None:
                 first_t = now
@@ -303,12 +352,12 @@ def realtime_master(
                 node.handle(msg)
                 busy += perf() - t
             if not node.cycle_complete(k):
-                incomplete += 1
+                c.incomplete += 1
                 t = perf()
                 node.on_deadline()  # close the cycle with what arrived (as lock-step does)
                 busy += perf() - t
             else:
-                cycle_span.add((monotonic() - now) * 1e6)
+                c.cycle_span.add((monotonic() - now) * 1e6)
                 # what is already queued (our own unit frames back: the neighbours' exchange
                 # of this cycle, heartbeats) is handled now, in the slack, not after the next
                 # SYNC, where it would hold the GIL while the drives answer
@@ -316,7 +365,7 @@ def realtime_master(
                 while (msg := bus.recv(timeout=0)) is not None:
                     node.handle(msg)
                 busy += perf() - t
-            compute.add(busy * 1e6)
+            c.compute.add(busy * 1e6)
             slack_until = next_deadline - SLACK_MARGIN_S
             if recorder is not None:
                 recorder.drain(slack_until)
@@ -329,36 +378,15 @@ def realtime_master(
         den = s_kk - s_k * s_k / s_n
         if den:
             slope = (s_kt - s_k * s_t / s_n) / den
-    cycles_run = lateness.count
-    total = cycles_run + skipped
-    per_leg = {
-        leg: {
-            "feedback_missing": p.stats.feedback_missing,
-            "cycles_missed": p.stats.cycles_missed,
-            "neighbour_stale": p.stats.neighbour_stale,
-        }
-        for leg, p in node.ports.items()
-    }
-    stats: dict[str, Any] = {
-        "period_us": period_s * 1e6,
-        "sync_source": "python (monotonic clock, sleep)",
-        "cycles_run": cycles_run,
-        "sync_lateness_us": lateness.summary(),
-        "interval_jitter_us": interval.summary(),
-        "compute_us": compute.summary(),
-        "cycle_span_us": cycle_span.summary(),
-        "overruns": overruns,
-        "cycles_skipped": skipped,
-        "deadline_misses": incomplete,
-        "deadline_miss_fraction": incomplete / total if total else 0.0,
-        "period_error_ppm": (slope / period_s - 1.0) * 1e6,
-        "last_sync_late_us": last_late * 1e6,
-        "legs": per_leg,
-        "policy": "skip (an overrun skips the periods already past; no catch-up burst)",
-        "gc": gcc.summary(),
-    }
-    if probe is not None:
-        stats["latency"] = probe.summary()
+    stats = c.summary(
+        node,
+        period_s,
+        slope,
+        source="python (monotonic clock, sleep)",
+        policy="skip (an overrun skips the periods already past; no catch-up burst)",
+        gc_control=gcc,
+        probe=probe,
+    )
     if recorder is not None:
         recorder.flush()
     return stats
@@ -403,14 +431,10 @@ def kernel_sync_master(
     sync_id = node.sync_frame_id
     decoder = protocol.decoder()
     unwrapper = CycleUnwrapper()
-    lateness = Histogram()  # handling time minus the SYNC's kernel time stamp
-    interval = Histogram()  # |SYNC interval - period|, kernel time stamps
-    compute = Histogram()
-    cycle_span = Histogram()
-    overruns = skipped = incomplete = rejected = 0
+    c = CycleStats()  # lateness: handling time minus the SYNC's kernel time stamp
+    rejected = 0
     prev: tuple[int, float] | None = None
     first: tuple[int, float] | None = None
-    last_late = math.nan
     gcc = gc_control if gc_control is not None else GcControl(False)
     n = node.max_cycles if killed_at is None else min(node.max_cycles, killed_at)
     monotonic, perf = time.monotonic, time.perf_counter
@@ -439,7 +463,7 @@ def kernel_sync_master(
                 busy += perf() - t
                 if not done and node.cycle_complete(k):
                     done = True
-                    cycle_span.add((monotonic() - began) * 1e6)
+                    c.cycle_span.add((monotonic() - began) * 1e6)
                     if recorder is not None:
                         recorder.drain(math.inf)
                     gcc.in_slack(k, began + period_s - SLACK_MARGIN_S)
@@ -455,24 +479,24 @@ def kernel_sync_master(
                 continue
             if k >= 0:
                 if not node.cycle_complete(k):
-                    incomplete += 1
+                    c.incomplete += 1
                     t = perf()
                     node.on_deadline()
                     busy += perf() - t
-                compute.add(busy * 1e6)
+                c.compute.add(busy * 1e6)
             k = sync.cycle
             if k >= n:
                 break
             stamp = msg.timestamp
             late = time.time() - stamp
-            last_late = late
-            lateness.add(late * 1e6)
+            c.last_late = late
+            c.lateness.add(late * 1e6)
             if late >= period_s:  # begun a period or more after its SYNC: an overrun
-                overruns += 1
+                c.overruns += 1
                 node.note_overrun(k, int(late // period_s))
-            skipped += sync.lost  # SYNCs the kernel sent that this socket never received
+            c.skipped += sync.lost  # SYNCs the kernel sent that this socket never received
             if prev is not None:
-                interval.add(abs((stamp - prev[1]) / (k - prev[0]) - period_s) * 1e6)
+                c.interval.add(abs((stamp - prev[1]) / (k - prev[0]) - period_s) * 1e6)
             prev = (k, stamp)
             if first is None:
                 first = (k, stamp)
@@ -485,38 +509,19 @@ def kernel_sync_master(
     finally:
         kernel.stop()
         gcc.stop()
-    total = lateness.count
     slope = period_s
     if first is not None and prev is not None and prev[0] > first[0]:
         slope = (prev[1] - first[1]) / (prev[0] - first[0])
-    stats: dict[str, Any] = {
-        "period_us": period_s * 1e6,
-        "sync_source": "kernel (SocketCAN broadcast manager, 240 precomputed frames)",
-        "cycles_run": total,
-        "sync_lateness_us": lateness.summary(),
-        "interval_jitter_us": interval.summary(),
-        "compute_us": compute.summary(),
-        "cycle_span_us": cycle_span.summary(),
-        "overruns": overruns,
-        "cycles_skipped": skipped,
-        "deadline_misses": incomplete,
-        "deadline_miss_fraction": incomplete / total if total else 0.0,
-        "period_error_ppm": (slope / period_s - 1.0) * 1e6,
-        "last_sync_late_us": last_late * 1e6,
-        "sync_frames_rejected": rejected,
-        "legs": {
-            leg: {
-                "feedback_missing": p.stats.feedback_missing,
-                "cycles_missed": p.stats.cycles_missed,
-                "neighbour_stale": p.stats.neighbour_stale,
-            }
-            for leg, p in node.ports.items()
-        },
-        "policy": "the kernel keeps the rate; a cycle begun a period late is an overrun",
-        "gc": gcc.summary(),
-    }
-    if probe is not None:
-        stats["latency"] = probe.summary()
+    stats = c.summary(
+        node,
+        period_s,
+        slope,
+        source="kernel (SocketCAN broadcast manager, 240 precomputed frames)",
+        policy="the kernel keeps the rate; a cycle begun a period late is an overrun",
+        gc_control=gcc,
+        probe=probe,
+    )
+    stats["sync_frames_rejected"] = rejected
     if recorder is not None:
         recorder.flush()
     return stats

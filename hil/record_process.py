@@ -36,6 +36,7 @@ from typing import Any
 import can
 
 from hil.errors import HilError
+from hil.frame_bytes import RX, TX, frame_flags, frame_from
 
 _FRAME = struct.Struct("<BdIHB")  # kind 0, timestamp, id, flags, payload length
 _TRUTH = struct.Struct("<Bd6d")  # kind 1, time, pose
@@ -47,7 +48,6 @@ the FD profile's traffic at 1 kHz."""
 START_TIMEOUT_S = 60.0
 CLOSE_TIMEOUT_S = 120.0
 
-_EXT, _FD, _BRS, _ERR, _RTR, _RX, _TX = (1 << i for i in range(7))
 
 
 def _writer_main(
@@ -88,19 +88,12 @@ def _writer_main(
                 if view[i] == 0:
                     _, stamp, fid, flags, n = _FRAME.unpack_from(view, i)
                     i += _FRAME.size
-                    msg = can.Message(
-                        timestamp=stamp,
-                        arbitration_id=fid,
-                        is_extended_id=bool(flags & _EXT),
-                        is_fd=bool(flags & _FD),
-                        bitrate_switch=bool(flags & _BRS),
-                        is_error_frame=bool(flags & _ERR),
-                        is_remote_frame=bool(flags & _RTR),
-                        is_rx=bool(flags & _RX),
-                        data=bytes(view[i : i + n]),
-                    )
+                    msg = frame_from(
+                        stamp, fid, flags, bytes(view[i : i + n]), is_rx=bool(flags & RX),
+                        channel=None,
+                    )  # fmt: skip
                     i += n
-                    frames.write(msg, "tx" if flags & _TX else "rx", stamp)
+                    frames.write(msg, "tx" if flags & TX else "rx", stamp)
                 else:
                     _, t_s, *pose = _TRUTH.unpack_from(view, i)
                     i += _TRUTH.size
@@ -242,15 +235,7 @@ class ProcessFrameRecorder:
 
     def __call__(self, msg: can.Message, direction: str) -> None:
         tx = direction == "tx"
-        flags = (
-            (_EXT if msg.is_extended_id else 0)
-            | (_FD if msg.is_fd else 0)
-            | (_BRS if msg.bitrate_switch else 0)
-            | (_ERR if msg.is_error_frame else 0)
-            | (_RTR if msg.is_remote_frame else 0)
-            | (_RX if msg.is_rx else 0)
-            | (_TX if tx else 0)
-        )
+        flags = frame_flags(msg) | (RX if msg.is_rx else 0) | (TX if tx else 0)
         data = msg.data
         self._buf += _FRAME.pack(0, time.time() if tx else msg.timestamp, msg.arbitration_id,
                                  flags, len(data))  # fmt: skip
