@@ -345,16 +345,18 @@ def _add_realtime_arguments(parser: argparse.ArgumentParser, *, flag_help: str) 
 
 
 def _realtime_options(args: argparse.Namespace) -> object:
-    from hil.realtime import RealtimeOptions, parse_cpu_list
+    from hil.realtime import RealtimeOptions, parse_cpu_list, uses_kernel_sync
 
     if not args.realtime and (
         args.rt_priority is not None or args.cpu is not None or args.sync != "auto"
     ):
         raise ConfigError("--rt-priority, --cpu and --sync need --realtime")
     cpus = parse_cpu_list(args.cpu) if args.cpu is not None else None
-    return RealtimeOptions(
+    options = RealtimeOptions(
         rt_priority=args.rt_priority, cpus=cpus, mlock=True, sync_source=args.sync
     )
+    uses_kernel_sync(options, args.interface)  # --sync kernel off SocketCAN: refused now
+    return options
 
 
 def _add_record_argument(parser: argparse.ArgumentParser) -> None:

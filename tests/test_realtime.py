@@ -345,6 +345,8 @@ def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_pat
         (["--rt-priority", "0"], "--rt-priority: value 0 outside 1 .. 99"),
         (["--cpu", "999"], "--cpu: value [999] names CPUs this process may not use"),
         (["--cpu", "x"], "--cpu: value 'x' is not a CPU list"),
+        (["--sync", "bogus"], "--sync: value 'bogus' is not one of auto, python, kernel"),
+        (["--sync", "kernel"], "--sync kernel: interface 'virtual' has no broadcast manager"),
     ],
 )
 def test_bad_realtime_options_exit_2_with_one_line(
