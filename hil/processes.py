@@ -1,12 +1,10 @@
 """Participants as separate processes (or threads): the emulator, and controller processes.
 
-Two modes. **Lock-step** (below). **Realtime** (:func:`run_controller` with ``realtime=True``):
-the SYNC master runs a fixed-rate loop on ``time.monotonic()`` with absolute deadlines
-``t0 + k T`` (no drift), sending the SYNC at the start of each period; a cycle that overruns
-its period is counted and the loop *skips* to the current period (never bursts to catch up);
-a unit whose feedback or neighbour frames did not arrive in time sends nothing for that cycle
-(the drive holds its last command), counted per leg. The emulator needs no mode: the SYNC is
-its clock, and it advances the plant by exactly one period per SYNC in both modes.
+Two modes. **Lock-step** (below). **Realtime** (``realtime=True``): the SYNC master's
+fixed-rate loop, or the SYNC from the kernel on SocketCAN, and the drives' own clock, with the
+process hygiene of :mod:`hil.realtime`; a unit whose feedback or neighbour frames did not
+arrive in time sends nothing for that cycle (the drive holds its last command), counted per
+leg.
 
 Lock-step across processes: the SYNC master sends SYNC k, waits until it has seen the force
 command of every leg for cycle k on the bus (its own come back by loopback), then sends SYNC
