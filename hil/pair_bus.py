@@ -1,6 +1,6 @@
 """A python-can bus between two processes of one machine: one end of a Unix socket pair.
 
-python-can's ``virtual`` bus does not cross processes, and its ``udp_multicast`` leaves the
+python-can's ``virtual`` bus does not cross processes, and its UDP multicast interface leaves the
 loopback range; SocketCAN vcan needs a kernel with CAN. The realtime demo's emulator child
 process (:func:`hil.realtime_run.run_realtime` with ``emulator="process"``) talks to the
 controller over a ``socketpair(AF_UNIX, SOCK_SEQPACKET)``: one datagram per frame (time stamp,
