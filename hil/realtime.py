@@ -534,7 +534,6 @@ def serve_realtime(
     timeout_s: float,
     *,
     recorder: ProcessFrameRecorder | None = None,
-    on_idle: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """The drives' own clock: a period after the last SYNC (or idle period) without a new
     SYNC, run one idle period. Ends at the NMT stop, or with
@@ -583,8 +582,6 @@ def serve_realtime(
         elif due is not None and monotonic() >= due:
             node.idle_period()
             idle += 1
-            if on_idle is not None:
-                on_idle()
             due += period_s
     if recorder is not None:
         recorder.flush()

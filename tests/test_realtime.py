@@ -364,12 +364,30 @@ def test_realtime_levers_need_realtime(tmp_path: Path) -> None:
     assert done.returncode == 2 and "need --realtime" in done.stderr
 
 
+def _emulator_thread(cfg: LoopConfig) -> tuple[Any, list[BaseException]]:
+    """`serve_emulator(cfg, realtime=True)` in a started thread; its exception, if any."""
+    import threading
+
+    from hil.processes import serve_emulator
+
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(cfg, timeout_s=20, realtime=True)
+        except BaseException as exc:  # reported by the test
+            errors.append(exc)
+
+    t = threading.Thread(target=emulate)
+    t.start()
+    return t, errors
+
+
 def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
     """`hil run --realtime --record` + `hil emulate --realtime` (threads, one virtual channel):
     every frame the master saw is in its log, whatever the load did to the cycles."""
-    import threading
 
-    from hil.processes import run_controller, serve_emulator
+    from hil.processes import run_controller
 
     channel = f"rt-rec-{uuid.uuid4().hex}"
     cfg = LoopConfig(
@@ -379,16 +397,7 @@ def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
         record_path=tmp_path / "master.mcap",
     )
     emu_cfg = LoopConfig(**{**vars(cfg), "record_path": tmp_path / "emu.mcap"})
-    errors: list[BaseException] = []
-
-    def emulate() -> None:
-        try:
-            serve_emulator(emu_cfg, timeout_s=20, realtime=True)
-        except BaseException as exc:
-            errors.append(exc)
-
-    t = threading.Thread(target=emulate)
-    t.start()
+    t, errors = _emulator_thread(emu_cfg)
     stats = run_controller(cfg, realtime=True, timeout_s=20)
     t.join(60)
     assert not errors
@@ -503,7 +512,7 @@ def test_the_kernel_sync_master_starts_each_cycle_on_the_sync_it_hears(
 
     import hil.kernel_sync as kernel_sync
     import hil.processes as processes
-    from hil.processes import run_controller, serve_emulator
+    from hil.processes import run_controller
     from hil.protocol.sync import sync_sequence
 
     class FakeKernel:
@@ -539,16 +548,7 @@ def test_the_kernel_sync_master_starts_each_cycle_on_the_sync_it_hears(
     monkeypatch.setattr(processes, "uses_kernel_sync", lambda opts, interface: True)
     channel = f"rt-kernel-{uuid.uuid4().hex}"
     cfg = LoopConfig(duration_s=1.2, rate_hz=250, bus=BusConfig("virtual", channel))
-    errors: list[BaseException] = []
-
-    def emulate() -> None:
-        try:
-            serve_emulator(cfg, timeout_s=20, realtime=True)
-        except BaseException as exc:
-            errors.append(exc)
-
-    t = threading.Thread(target=emulate)
-    t.start()
+    t, errors = _emulator_thread(cfg)
     stats = run_controller(cfg, realtime=True, timeout_s=20)
     t.join(60)
     assert not errors, errors
