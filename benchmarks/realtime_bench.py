@@ -8,6 +8,10 @@ Run: ``make bench-realtime`` (``python -m benchmarks.realtime_bench``). Options:
   (``python3 -c 'while True: pass'``, started by the benchmark, ``--load-procs N`` of them);
 * ``--rt-priority N`` / ``--cpu LIST``: the runs' SCHED_FIFO priority and affinity;
 * ``--emulator thread|process``: where the emulator runs (``hil demo --realtime --emulator``);
+* ``--wakeup S``: first, the host's own wake-up latency: a loop that does nothing but sleep to
+  absolute deadlines at the first rate for S seconds (SCHED_FIFO when ``--rt-priority`` is
+  given), with idle CPUs free to halt and with ``/dev/cpu_dma_latency`` held at 0; a wake-up
+  later than two periods is what trips the drives' SYNC watchdog whatever the loop does;
 * ``--levers``: at the first rate, idle, the run with each hygiene lever switched off in turn
   (GC control, warm-up, the deferred MCAP writer, the plant's integration in slack, sleeping
   instead of spinning before the SYNC), against all levers on.
@@ -34,7 +38,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-LEVERS = ("gc_control", "warm_up", "deferred_recording", "advance_in_slack", "sleep_wait")
+LEVERS = (
+    "gc_control",
+    "warm_up",
+    "deferred_recording",
+    "advance_in_slack",
+    "sleep_wait",
+    "cpu_latency",
+)
 LOAD_CODE = "while True: pass"
 
 
@@ -63,6 +74,7 @@ def _one(rate: float, out: Path, opts: dict[str, Any], off: str | None) -> dict[
         defer_recording=off != "deferred_recording",
         integrate_in_slack=off != "advance_in_slack",
         mlock=True,  # as `hil demo --realtime`
+        cpu_latency=off != "cpu_latency",  # as `hil demo --realtime`
     )
     import contextlib
     import io
@@ -84,8 +96,48 @@ def _lockstep_table(rate: float) -> dict[str, float]:
     return run_lockstep(LoopConfig(rate_hz=rate)).log.table2()
 
 
+def _wakeup(rate: float, seconds: float, opts: dict[str, Any]) -> dict[str, Any]:
+    """The host's wake-up latency: sleep to absolute deadlines, do nothing else (the child)."""
+    from hil.realtime import RealtimeOptions, prepare_process, wait_until
+    from hil.rt_stats import Histogram
+
+    options = RealtimeOptions(
+        rt_priority=opts.get("rt_priority"),
+        cpus=tuple(opts["cpus"]) if opts.get("cpus") else None,
+        mlock=True,
+        cpu_latency=bool(opts.get("cpu_latency")),
+    )
+    applied = prepare_process(options, lambda line: print(line, file=sys.stderr))
+    period = 1.0 / rate
+    late = Histogram()
+    n = int(seconds * rate)
+    over = [0, 0, 0]  # later than 0.5, 1 and 2 periods
+    t0 = time.monotonic() + period
+    for k in range(n):
+        deadline = t0 + k * period
+        wait_until(deadline)
+        lag = time.monotonic() - deadline
+        late.add(lag * 1e6)
+        for i, f in enumerate((0.5, 1.0, 2.0)):
+            over[i] += lag > f * period
+    return {"late": late.summary(), "over": over, "n": n, "applied": applied}
+
+
+def _wakeup_report(label: str, run: dict[str, Any]) -> str:
+    if "error" in run:
+        return f"{label:24} probe failed: {run['error']}"
+    n, (half, one, two) = run["n"], run["over"]
+    return (
+        f"{label:24} wake-up lateness {_fmt(run['late'])} us (p50/p99/max); later than "
+        f"0.5 / 1 / 2 periods: {half} / {one} / {two} of {n} ({100 * two / n:.3f} % > 2)"
+    )
+
+
 def _child(args: argparse.Namespace) -> None:
     opts = json.loads(args.child_opts)
+    if args.child == "wakeup":
+        print(json.dumps(_wakeup(args.child_rate, float(opts["seconds"]), opts)))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         if args.child == "lockstep":
             print(json.dumps({"table": _lockstep_table(args.child_rate)}))
@@ -158,6 +210,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rt-priority", type=int, default=None)
     parser.add_argument("--cpu", default=None)
     parser.add_argument("--levers", action="store_true")
+    parser.add_argument("--wakeup", type=float, default=0.0, metavar="S")
     parser.add_argument("--emulator", choices=("thread", "process"), default="thread")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-rate", type=float, default=None, help=argparse.SUPPRESS)
@@ -177,6 +230,14 @@ def main(argv: list[str] | None = None) -> None:
         f"CPUs, rt-priority {args.rt_priority}, cpu {args.cpu or 'any'}, emulator in a "
         f"{args.emulator}"
     )
+    if args.wakeup > 0:
+        print(f"\nHost wake-up latency at {rates[0]:g} Hz, {args.wakeup:g} s, idle (sleep only)")
+        for qos in (False, True):
+            probe = {**opts, "seconds": args.wakeup, "cpu_latency": qos}
+            label = "cpu_dma_latency 0" if qos else "idle CPUs may halt"
+            print(_wakeup_report(label, _spawn("wakeup", rates[0], probe)))
+            sys.stdout.flush()
+        print()
     refs = {rate: _spawn("lockstep", rate, opts).get("table", {}) for rate in rates}
     conditions = [("idle", 0)]
     if args.load:

@@ -353,7 +353,11 @@ def _realtime_options(args: argparse.Namespace) -> object:
         raise ConfigError("--rt-priority, --cpu and --sync need --realtime")
     cpus = parse_cpu_list(args.cpu) if args.cpu is not None else None
     options = RealtimeOptions(
-        rt_priority=args.rt_priority, cpus=cpus, mlock=True, sync_source=args.sync
+        rt_priority=args.rt_priority,
+        cpus=cpus,
+        mlock=True,
+        cpu_latency=True,
+        sync_source=args.sync,
     )
     uses_kernel_sync(options, args.interface)  # --sync kernel off SocketCAN: refused now
     return options

@@ -43,6 +43,7 @@ import gc
 import logging
 import math
 import os
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -65,6 +66,11 @@ SYNC_SOURCES = ("auto", "python", "kernel")
 """Who times the SYNC: the master's loop (python), SocketCAN's broadcast manager (kernel),
 or the kernel where the bus is SocketCAN and the loop elsewhere (auto)."""
 
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+"""Linux's PM QoS device: while a process holds it open with a value written, no idle CPU
+enters a state whose exit latency exceeds the value (0: idle CPUs poll instead of halting)."""
+_qos_fds: list[int] = []  # held open for the life of the process (closing it drops the request)
+
 _PR_SET_TIMERSLACK = 29
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
@@ -83,6 +89,7 @@ class RealtimeOptions:
     defer_recording: bool = True  # MCAP frames written by a writer process, not as they pass
     sync_source: str = "auto"  # "python", "kernel" (SocketCAN BCM) or "auto" (kernel there)
     switch_interval_s: float | None = None  # the GIL's switch interval; None: Python's 5 ms
+    cpu_latency: bool = False  # hold /dev/cpu_dma_latency at 0 (the CLI's realtime runs: on)
 
     def __post_init__(self) -> None:
         if self.sync_source not in SYNC_SOURCES:
@@ -168,11 +175,43 @@ def prepare_process(opts: RealtimeOptions, say: Callable[[str], None]) -> dict[s
                 f"mlockall: refused by the OS ({reason}; needs root or CAP_IPC_LOCK / a "
                 "memlock limit); pages may be swapped out"
             )
+    if opts.cpu_latency:
+        applied["cpu_latency_us"] = hold_cpu_latency(0, say)
     applied["timer_slack_ns"] = TIMER_SLACK_NS if set_timer_slack() else None
     if opts.switch_interval_s is not None:
         sys.setswitchinterval(opts.switch_interval_s)
     applied["switch_interval_s"] = sys.getswitchinterval()
     return applied
+
+
+def hold_cpu_latency(us: int, say: Callable[[str], None]) -> int | None:
+    """Ask Linux's PM QoS for at most ``us`` microseconds of CPU wake-up latency, for the rest
+    of this process's life (what ``cyclictest`` does): with 0 an idle CPU polls rather than
+    halts, so a timer or a frame wakes the loop without the exit from a sleep state, which in
+    a virtual machine is the hypervisor rescheduling the halted vCPU (measured on this machine:
+    README "Wall-clock time"). Returns the value held, or None with one line through ``say``
+    where the device is missing or refused."""
+    if _qos_fds:
+        return us
+    try:
+        fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+    except OSError as exc:
+        say(
+            f"{CPU_DMA_LATENCY} {us}: refused by the OS ({exc.strerror}; needs root and a "
+            "Linux kernel with PM QoS); idle CPUs may sleep, and waking them takes longer"
+        )
+        return None
+    try:
+        os.write(fd, struct.pack("i", us))
+    except OSError as exc:
+        os.close(fd)
+        say(
+            f"{CPU_DMA_LATENCY} {us}: refused by the OS ({exc.strerror}); idle CPUs may "
+            "sleep, and waking them takes longer"
+        )
+        return None
+    _qos_fds.append(fd)
+    return us
 
 
 class GcControl:

@@ -276,6 +276,33 @@ def test_a_refused_lever_is_one_line_and_the_run_goes_on(monkeypatch: pytest.Mon
     assert "--cpu [0]" in said[0]
 
 
+def test_the_cpu_latency_request_is_written_held_and_refused_in_one_line(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import struct
+
+    import hil.realtime as realtime
+
+    monkeypatch.setattr(realtime, "_qos_fds", [])
+    monkeypatch.setattr(realtime, "CPU_DMA_LATENCY", str(tmp_path / "missing" / "qos"))
+    said: list[str] = []
+    applied = prepare_process(RealtimeOptions(cpu_latency=True), said.append)
+    assert applied["cpu_latency_us"] is None and realtime._qos_fds == []
+    assert len(said) == 1 and "\n" not in said[0] and "qos" in said[0]
+    device = tmp_path / "qos"  # a file stands for the device: what is written, and kept open
+    device.write_bytes(b"")
+    monkeypatch.setattr(realtime, "CPU_DMA_LATENCY", str(device))
+    applied = prepare_process(RealtimeOptions(cpu_latency=True), said.append)
+    try:
+        assert applied["cpu_latency_us"] == 0 and len(said) == 1
+        assert device.read_bytes() == struct.pack("i", 0)
+        assert len(realtime._qos_fds) == 1
+        os.fstat(realtime._qos_fds[0])  # still open: closing it would drop the request
+    finally:
+        for fd in realtime._qos_fds:
+            os.close(fd)
+
+
 def test_gc_control_freezes_then_gives_the_collector_back() -> None:
     assert gc.isenabled()
     control = GcControl(True)
