@@ -276,7 +276,8 @@ def test_frame_copied_to_another_id_fails_the_crc() -> None:
     decoder = PROTOCOL.decoder()
     rejected(decoder, copy(feedback(leg=1), arbitration_id=0x182), Reason.BAD_CRC)
     # the same content sent as the FD twin of the message
-    rejected(decoder, copy(feedback(leg=1), arbitration_id=0x281, is_fd=True), Reason.BAD_CRC)
+    twin = copy(feedback(leg=1), arbitration_id=0x281, is_fd=True, bitrate_switch=True)
+    rejected(decoder, twin, Reason.BAD_CRC)
     command = PROTOCOL.encode_command(1, force_n=100.0, controlword=0x0F, mode=10, counter=0)
     payload = bytearray(command.data)
     rejected(decoder, copy(command, arbitration_id=0x202, data=payload), Reason.BAD_CRC)
@@ -338,8 +339,29 @@ def test_frame_format_must_match_the_dbc() -> None:
     result = rejected(decoder, copy(fd_msg, is_fd=False, bitrate_switch=False), Reason.WRONG_FORMAT)
     assert "classical CAN frame, the DBC says CAN FD" in str(result)
     rejected(decoder, copy(feedback(), is_fd=True), Reason.WRONG_FORMAT)
-    # an FD frame is still accepted without bit rate switch (a bus setting, not content)
-    assert isinstance(decoder.decode(copy(fd_msg, bitrate_switch=False)), Decoded)
+    # the bit-rate switch as the DBC's CANFD_BRS (the FD profiles' data phase; the bus load is
+    # budgeted with it): an FD frame without it, or a classical frame claiming it, is refused
+    assert PROTOCOL.message("FEEDBACK_FD_1").bitrate_switch
+    result = rejected(decoder, copy(fd_msg, bitrate_switch=False), Reason.WRONG_FORMAT)
+    assert "bit-rate switch off, the DBC says CANFD_BRS 1" in str(result)
+    result = rejected(decoder, copy(feedback(), bitrate_switch=True), Reason.WRONG_FORMAT)
+    assert "bit-rate switch on, the DBC says a classical frame" in str(result)
+    assert decoder.rejections[Reason.WRONG_FORMAT] == 4 and decoder.accepted == 0
+    # the same frames with the DBC's flags pass (nothing else was wrong with them)
+    assert isinstance(decoder.decode(fd_msg), Decoded)
+    assert isinstance(decoder.decode(feedback()), Decoded)
+
+
+def test_dlc_must_give_the_data_length() -> None:
+    """python-can's ``dlc`` is the payload length in bytes: a frame whose DLC says otherwise
+    (a log or a driver that disagrees with itself) is refused as a wrong length."""
+    decoder = PROTOCOL.decoder()
+    for fd, dlc in ((False, 7), (False, 0), (False, 15), (True, 12), (True, 7)):
+        msg = feedback(fd=fd)
+        result = rejected(decoder, copy(msg, dlc=dlc), Reason.WRONG_LENGTH)
+        assert f"DLC {dlc} with 8 data bytes" in str(result)
+    assert decoder.accepted == 0
+    assert isinstance(decoder.decode(copy(feedback(), dlc=8)), Decoded)
 
 
 def test_unknown_identifier_extended_id_and_error_frame_are_rejected() -> None:

@@ -33,8 +33,8 @@ def _values(layout: MessageLayout, rng: random.Random) -> dict[str, float]:
 
 def _frame(layout: MessageLayout, rng: random.Random) -> can.Message:
     """A frame on ``layout``'s identifier: a good one half the time, else random bytes (the
-    CRC right half of the time); now and then a bit flipped, another length or format, an
-    extended id, an error or a remote frame."""
+    CRC right half of the time); now and then a bit flipped, another length, DLC, format or
+    bit-rate switch, an extended id, an error or a remote frame."""
     if rng.random() < 0.5:
         data = pack(layout, _values(layout, rng))
         if rng.random() < 0.1:
@@ -48,8 +48,10 @@ def _frame(layout: MessageLayout, rng: random.Random) -> can.Message:
     return can.Message(
         arbitration_id=layout.frame_id,
         data=data,
+        dlc=len(data) if rng.random() < 0.95 else rng.choice([len(data) - 1, len(data) + 1]),
         is_extended_id=rng.random() < 0.02,
         is_fd=layout.is_fd if rng.random() < 0.95 else not layout.is_fd,
+        bitrate_switch=layout.bitrate_switch if rng.random() < 0.95 else not layout.bitrate_switch,
         is_error_frame=rng.random() < 0.01,
         is_remote_frame=rng.random() < 0.01,
     )

@@ -9,8 +9,11 @@ identifier) and the rejection counts of one receiving node; every node owns one.
 :meth:`Decoder.decode` checks, in this order, and never raises for any frame:
 
 1. unknown identifier (11-bit id not in the DBC, an extended id, or an error frame),
-2. payload length equal to the DBC length (a remote frame has none),
-3. frame format: the CAN FD flag as in the DBC,
+2. payload length equal to the DBC length (a remote frame has none), and the DLC equal to it
+   (python-can's ``dlc`` is the payload length in bytes, at most 8 on a classical frame, as
+   python-can's own message check has it),
+3. frame format: the CAN FD flag as in the DBC, and the bit-rate-switch flag as the DBC's
+   ``CANFD_BRS`` of the message (the FD profiles' data phase; never on a classical frame),
 4. E2E CRC with the message's data id,
 5. every signal within the DBC minimum/maximum (before the counter, so that a refused frame
    never moves the receiver's counter state),
@@ -463,10 +466,27 @@ class Decoder:
             return self._reject(
                 msg, Reason.WRONG_LENGTH, layout.name, f"{got}, the DBC says {layout.length} bytes"
             )
+        if msg.dlc != len(data):
+            return self._reject(
+                msg,
+                Reason.WRONG_LENGTH,
+                layout.name,
+                f"DLC {msg.dlc} with {len(data)} data bytes: the DLC must give the data length",
+            )
         if bool(msg.is_fd) is not layout.is_fd:
             got, want = ("CAN FD", "classical CAN") if msg.is_fd else ("classical CAN", "CAN FD")
             return self._reject(
                 msg, Reason.WRONG_FORMAT, layout.name, f"{got} frame, the DBC says {want}"
+            )
+        if bool(msg.bitrate_switch) is not layout.bitrate_switch:
+            got = "on" if msg.bitrate_switch else "off"
+            want = (
+                f"CANFD_BRS {int(layout.bitrate_switch)} for it"
+                if layout.is_fd
+                else "a classical frame, which has no data phase"
+            )
+            return self._reject(
+                msg, Reason.WRONG_FORMAT, layout.name, f"bit-rate switch {got}, the DBC says {want}"
             )
         lost = 0
         counter: int | None = None

@@ -9,10 +9,10 @@ written with ``repr`` (exact round trip) and the formulas are cantools' own
 cantools' encode/decode exactly (checked by the tests).
 
 :func:`compile_receiver` writes the receiver's hot path of one message: every check of
-:meth:`hil.protocol.codec.Decoder.decode` (identifier format, length, frame format, CRC, ranges,
-alive counter +1) in one function that returns the values as a tuple, or ``None`` -- without
-touching any state -- for every frame that is not the common good case, which the caller then
-hands to the full decoder for its verdict.
+:meth:`hil.protocol.codec.Decoder.decode` (identifier format, length and DLC, frame format and
+bit-rate switch, CRC, ranges, alive counter +1) in one function that returns the values as a
+tuple, or ``None`` -- without touching any state -- for every frame that is not the common good
+case, which the caller then hands to the full decoder for its verdict.
 
 On any range failure the generated code defers to the generic, table-driven
 :func:`~hil.protocol.layout.pack`/:func:`~hil.protocol.layout.unpack`, which build the precise
@@ -211,11 +211,13 @@ def compile_receiver(layout: MessageLayout, order: tuple[str, ...]) -> Callable[
     if unknown:
         raise ValueError(f"message {layout.label()}: no signal(s) {unknown}")
     fd_test = "not msg.is_fd" if layout.is_fd else "msg.is_fd"
+    brs_test = "not msg.bitrate_switch" if layout.bitrate_switch else "msg.bitrate_switch"
     body = [
         "    def receive(msg):",
         "        d = msg.data",
         "        if (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame",
-        f"                or len(d) != {layout.length} or {fd_test}):",
+        f"                or len(d) != {layout.length} or msg.dlc != {layout.length}",
+        f"                or {fd_test} or {brs_test}):",
         "            return None",
         f"        if {_crc_expression(layout, 'd')} != d[{layout.crc_index}]:",
         "            return None",
