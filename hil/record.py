@@ -9,6 +9,14 @@ Channels (all JSON-encoded with a JSON schema, so Foxglove's Plot panel reads th
 
 Metadata records hold the run configuration, the DBC text and the project version. Chunks are
 small (``chunk_size``), so a crash loses at most the last chunk; :meth:`close` is idempotent.
+
+Every CRC MCAP has is written: each chunk's (over its uncompressed records), the data
+section's (the DataEnd record: everything from the file's start, metadata and message indexes
+included) and the summary's (the footer), so that :mod:`hil.log_verify` can check every byte.
+Each channel's messages are numbered from 0 (``sequence``) and their log times never go
+backwards: a record is logged at its own time stamp, or at the channel's previous log time
+when its stamp is earlier (a frame received before one the process sent, stamped with the
+bus's earlier receive time); the record itself keeps its time stamp.
 """
 
 from __future__ import annotations
@@ -90,10 +98,17 @@ class McapRecorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer = Writer(
+            self._stream,
+            chunk_size=chunk_size,
+            compression=CompressionType.ZSTD,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
         self._writer.start(profile="", library=f"stewart-hil {__version__}")
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        self._log_time_ns: dict[int, int] = {}  # the last log time of each channel
         self.frames_recorded: dict[str, int] = {}
         self.messages_recorded = 0
         self._closed = False
@@ -116,10 +131,14 @@ class McapRecorder:
             cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
             self._channels[topic] = cid
             self._sequence[cid] = 0
+            self._log_time_ns[cid] = 0
         return cid
 
     def write(self, channel_id: int, log_time_s: float, record: Mapping[str, Any]) -> None:
-        ns = round(log_time_s * 1e9)
+        """One record on a channel, logged at ``log_time_s`` (or at the channel's last log
+        time, if that is later: log times never go backwards within a channel)."""
+        ns = max(round(log_time_s * 1e9), self._log_time_ns[channel_id])
+        self._log_time_ns[channel_id] = ns
         seq = self._sequence[channel_id]
         self._sequence[channel_id] = seq + 1
         self._writer.add_message(
