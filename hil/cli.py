@@ -16,7 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from hil.errors import ConfigError, HilError
+from hil.errors import ConfigError, HilError, LogDamagedError
 from hil.protocol.busload import bus_load, format_report
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import load_profile, shipped_profile_names
@@ -625,7 +625,7 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from hil.replay import check_dbc, export_log, import_log, read_log, replay_against_controller
+    from hil.replay import import_log, read_log
 
     if args.import_to:
         if args.against_controller or args.export:
@@ -637,6 +637,27 @@ def _run_replay(args: argparse.Namespace) -> int:
         print(f"imported {count} frames from {args.log} into {args.import_to}")
         return EXIT_OK
     contents = read_log(args.log)
+    damage = contents.error
+    if damage is not None and not contents.frames:
+        raise LogDamagedError(str(damage))  # nothing to replay or export: no output file
+    for warning in contents.warnings:
+        print(warning, file=sys.stderr)
+    try:
+        status = _replay_actions(args, contents)
+    except HilError as exc:
+        if damage is None:
+            raise
+        # what the damaged log lacks (its metadata, ...) stopped the action: one line for both
+        raise LogDamagedError(f"{damage}; the replay stopped on it: {exc}") from exc
+    if damage is not None:
+        raise LogDamagedError(str(damage))
+    return status
+
+
+def _replay_actions(args: argparse.Namespace, contents: Any) -> int:
+    """--export, --onto-bus and --against-controller on the frames read; the exit status."""
+    from hil.replay import check_dbc, export_log, replay_against_controller
+
     status = EXIT_OK
     buses = sorted({bus for bus, _ in contents.frames})
     print(f"{args.log}: {len(contents.frames)} frames read (buses: {', '.join(buses) or '-'})")
@@ -666,9 +687,6 @@ def _run_replay(args: argparse.Namespace) -> int:
         print(report.summary())
         if report.differences or report.problems:
             status = EXIT_PROBLEM
-    if contents.error is not None:
-        print(f"hil replay: error: {contents.error}", file=sys.stderr)
-        status = EXIT_PROBLEM
     return status
 
 
@@ -725,6 +743,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     old = _install_signal_handlers() if args.command in SIGNAL_HANDLED else {}
     try:
         return run(args)
+    except LogDamagedError as exc:
+        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_PROBLEM
     except (HilError, PlantError) as exc:
         print(f"hil {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -26,3 +26,9 @@ class EncodeError(HilError, ValueError):
 
 class KernelSyncError(HilError):
     """The SYNC cannot be handed to the kernel's broadcast manager (not SocketCAN, refused)."""
+
+
+class LogDamagedError(HilError):
+    """A log is damaged (or not a log of its format): the message gives the byte offset (or the
+    frame), the region and what was read there, and what was read before it. The command line
+    exits with status 1."""

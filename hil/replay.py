@@ -1,11 +1,12 @@
 """``hil replay``: read a recorded run back; replay the drives' side against a controller;
 export to / import from the log formats python-can reads and writes.
 
-* :func:`read_log` reads an MCAP log written by :class:`~hil.record.McapRecorder` with the
-  *streaming* reader (no summary section needed): the metadata records and every raw frame of
-  the ``/can/<bus>/frames`` channels, in file order. A truncated or corrupt file is read as far
-  as it is readable; :attr:`LogContents.error` then says where it stopped (byte offset of the
-  end of the last complete record, frames read). A crash loses at most the open chunk.
+* :func:`read_log` reads an MCAP log written by :class:`~hil.record.McapRecorder` and verifies
+  all of it (:mod:`hil.log_verify`: every record's opcode and length, every CRC, the indexes,
+  the statistics, log times and sequence numbers per channel): the metadata records and every
+  raw frame of the ``/can/<bus>/frames`` channels, in file order. A damaged file is read up to
+  its first damage; :attr:`LogContents.error` then says where (byte offset, region), what was
+  read there and how many frames before it. A crash loses at most the open chunk.
 * :func:`replay_against_controller` is the firmware regression check: a fresh controller node,
   built from the run's configuration in the log's ``run`` metadata (optionally changed), gets
   the logged frames of the drives (every message whose DBC senders are all ``DRIVE_<i>``
@@ -23,20 +24,20 @@ from __future__ import annotations
 
 import ast
 import hashlib
-import struct
+import mmap
+import os
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import can
-from mcap.exceptions import EndOfFile
-from mcap.records import Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Metadata
 
-from hil.errors import HilError
+from hil.errors import HilError, LogDamagedError
+from hil.log_verify import LogDamage, VerifyingReader
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
 from hil.protocol.sync import CycleUnwrapper
 from hil.record import McapRecorder
@@ -54,29 +55,41 @@ class DbcMismatchError(HilError):
 
 @dataclass(frozen=True)
 class ReadError:
-    """Where reading a damaged log stopped."""
+    """Where reading a damaged log stopped, and what it read there
+    (:class:`hil.log_verify.LogDamage`)."""
 
-    offset: int  # bytes: the end of the last complete record read
+    path: Path
+    offset: int  # bytes: where the damage was read (the start of the record holding it)
     size: int  # bytes in the file
-    frames: int  # raw frames read before the error
+    frames: int  # raw frames read and verified before the damage (those of whole chunks)
+    region: str
     detail: str
+    not_mcap: bool = False  # the file is not an MCAP file at all (empty, another format)
 
     def __str__(self) -> str:
+        if self.not_mcap:
+            return (
+                f"log '{self.path}' is not an MCAP file ({self.detail}); a python-can log "
+                "(.log .asc .blf .csv) is converted with --import OUT.mcap"
+            )
         return (
-            f"log unreadable after byte {self.offset} of {self.size} "
-            f"({self.size - self.offset} bytes not read, {self.frames} frames read before): "
-            f"{self.detail}"
+            f"log '{self.path}' is damaged at byte {self.offset} of {self.size}, in "
+            f"{self.region}: {self.detail}; {self.frames} frames read and verified before it"
         )
 
 
 @dataclass
 class LogContents:
-    """What a log holds: metadata by record name, raw frames by bus in file order."""
+    """What a log holds: metadata by record name, raw frames by bus in file order.
+
+    ``error``: the log is damaged, and ``frames`` are those before the damage (whole chunks,
+    in file order); ``warnings``: harmless findings (bytes after the end of the MCAP file)."""
 
     path: Path
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     frames: list[tuple[str, can.Message]] = field(default_factory=list)  # (bus, frame)
     error: ReadError | None = None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def run(self) -> dict[str, str]:
@@ -98,44 +111,69 @@ def message_from_record(record: Mapping[str, Any]) -> can.Message:
     )
 
 
+def _frame_bus(topic: str) -> str | None:
+    """The bus of a ``/can/<bus>/frames`` topic, else None."""
+    if topic.startswith("/can/") and topic.endswith(FRAMES_TOPIC_SUFFIX):
+        return topic[len("/can/") : -len(FRAMES_TOPIC_SUFFIX)]
+    return None
+
+
 def read_log(path: str | Path) -> LogContents:
-    """Read an MCAP log as far as it is readable (``error`` set if it stopped early)."""
+    """Read an MCAP log and verify it (:mod:`hil.log_verify`): every record, CRC, index and
+    statistic. A damaged log is read up to its first damage: ``error`` says where and what,
+    ``frames`` holds the frames of the whole chunks before it."""
     import json
 
     path = Path(path)
     contents = LogContents(path)
     try:
-        size = path.stat().st_size
         raw = open(path, "rb")  # noqa: SIM115 - closed below
+        size = os.fstat(raw.fileno()).st_size
     except OSError as exc:
         raise HilError(f"log '{path}': cannot be read ({exc.strerror})") from exc
-    frame_channels: dict[int, str] = {}
-    offset = 0
-    with raw:
-        # a BufferedReader is read as given (no read-ahead of its own): tell() is the end of
-        # the last record the streaming reader consumed
-        reader = StreamReader(raw, validate_crcs=True)
+    with raw, mmap.mmap(raw.fileno(), 0, access=mmap.ACCESS_READ) if size else _Empty() as data:
+        reader = VerifyingReader(data)  # type: ignore[arg-type]
+        buses: dict[int, str | None] = {}
         try:
-            for record in reader.records:
-                if isinstance(record, Metadata):
-                    contents.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Channel):
-                    topic = record.topic
-                    if topic.startswith("/can/") and topic.endswith(FRAMES_TOPIC_SUFFIX):
-                        frame_channels[record.id] = topic[len("/can/") : -len(FRAMES_TOPIC_SUFFIX)]
-                elif isinstance(record, Message):
-                    bus = frame_channels.get(record.channel_id)
-                    if bus is not None:
-                        msg = message_from_record(json.loads(record.data))
-                        contents.frames.append((bus, msg))
-                offset = raw.tell()
-        except Exception as exc:  # truncated or corrupt: EndOfFile, CRC, zstd, JSON, ...
-            if isinstance(exc, EndOfFile | struct.error):
-                detail = "the file ends inside a record (truncated: a crash or a cut copy)"
-            else:
-                detail = f"corrupt record ({type(exc).__name__}: {exc})"
-            contents.error = ReadError(offset, size, len(contents.frames), detail)
+            for item in reader.read():
+                if isinstance(item, Metadata):
+                    contents.metadata[item.name] = dict(item.metadata)
+                    continue
+                frames = []
+                for channel, message in item.messages:
+                    bus = buses.get(channel.id, "")
+                    if bus == "":
+                        bus = buses[channel.id] = _frame_bus(channel.topic)
+                    if bus is None:
+                        continue
+                    try:
+                        msg = message_from_record(json.loads(message.data))
+                    except (ValueError, KeyError, TypeError) as exc:
+                        raise LogDamage(
+                            item.offset,
+                            item.region,
+                            f"message {message.sequence} on '{channel.topic}' is not a frame "
+                            f"record ({type(exc).__name__}: {exc})",
+                        ) from None
+                    frames.append((bus, msg))
+                contents.frames.extend(frames)
+        except LogDamage as damage:
+            contents.error = ReadError(
+                path, damage.offset, size, len(contents.frames), damage.region, damage.detail,
+                damage.not_mcap,
+            )  # fmt: skip
+        contents.warnings = [f"warning: log '{path}': {w}" for w in reader.warnings]
     return contents
+
+
+class _Empty(bytes):
+    """An empty file's contents (mmap cannot map 0 bytes), as a context manager."""
+
+    def __enter__(self) -> bytes:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
 
 
 # --- DBC version -----------------------------------------------------------------------------
@@ -620,7 +658,10 @@ def import_log(
 ) -> int:
     """Read any ``can.LogReader`` format into an MCAP with raw and decoded channels (bus name:
     ``bus_name``, else the frame's channel as the format gives it, else ``log``); returns the
-    number of frames."""
+    number of frames. A source that python-can cannot read to its end, or a BLF file whose
+    size is not the one its header gives, raises :class:`~hil.errors.LogDamagedError` naming
+    the frames read (they are in ``out``). (The text formats carry no check of their own: a
+    file cut at the end of a line reads as a shorter log.)"""
     protocol = protocol or Protocol.load()
     decoder = protocol.decoder()
     units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
@@ -639,7 +680,7 @@ def import_log(
             dbc_text=dbc_text,
         ) as recorder,
     ):
-        for msg in reader:
+        for msg in _frames_of(reader, source, out):
             if infer_fd:
                 layout = None if msg.is_extended_id else protocol.by_id(msg.arbitration_id)
                 if layout is not None and len(msg.data) == layout.length:
@@ -655,7 +696,36 @@ def import_log(
                     units.get(result.name),
                 )
             count += 1
+    declared = getattr(reader, "file_size", 0) if suffix == ".blf" else 0
+    if declared and declared != os.path.getsize(source):
+        raise LogDamagedError(
+            f"log '{source}' is damaged: its BLF header gives {declared} bytes, the file has "
+            f"{os.path.getsize(source)} (truncated, or bytes added); the {count} frames read "
+            f"were imported into '{out}'"
+        )
     return count
+
+
+def _frames_of(
+    reader: Iterable[can.Message], source: str | Path, out: str | Path
+) -> Iterator[can.Message]:
+    """The frames of a ``can.LogReader``; what its parser raises (each format's own errors:
+    ValueError, UnicodeDecodeError, zlib.error, struct.error, ...) as a damaged log."""
+    frames = iter(reader)
+    count = 0
+    while True:
+        try:
+            msg = next(frames)
+        except StopIteration:
+            return
+        except Exception as exc:  # a third-party parser: any error of it is damage
+            what = " ".join(f"{type(exc).__name__}: {exc}".split())
+            raise LogDamagedError(
+                f"log '{source}' is damaged after frame {count} (python-can's reader of its "
+                f"format: {what}); the {count} frames before it were imported into '{out}'"
+            ) from exc
+        count += 1
+        yield msg
 
 
 # --- onto a bus ------------------------------------------------------------------------------

@@ -205,7 +205,7 @@ def test_sigkill_mid_run_leaves_completed_chunks_readable(tmp_path: Path) -> Non
     assert contents.error is not None  # no footer: it says where it stopped
     assert 0 < contents.error.offset <= contents.error.size == log.stat().st_size
     assert contents.error.frames == len(contents.frames)
-    assert "log unreadable after byte" in str(contents.error)
+    assert "is damaged at byte" in str(contents.error) and "truncated" in str(contents.error)
     assert contents.metadata["run"]["dbc_sha256"]
     # the frames read are whole cycles' worth in bus order: SYNC first
     assert contents.frames[0][1].arbitration_id == 0x000  # NMT start

@@ -422,7 +422,8 @@ def test_truncated_log_is_read_as_far_as_readable(tmp_path: Path, fraction: floa
     assert got.error is not None
     assert got.error.size == size and got.error.offset <= size
     assert got.error.frames == len(got.frames)
-    assert str(got.error).startswith(f"log unreadable after byte {got.error.offset} of {size}")
+    assert f"is damaged at byte {got.error.offset} of {size}" in str(got.error)
+    assert "truncated" in str(got.error)
     # the frames read are exactly the log's first frames: every chunk completed before the cut
     assert [frame_key(m) for _, m in got.frames] == [
         frame_key(m) for _, m in full.frames[: len(got.frames)]
@@ -448,12 +449,12 @@ def test_truncated_log_replay_and_export_stop_with_a_clear_error(
     assert main(["replay", str(cut), "--export", str(exported)]) == EXIT_PROBLEM
     err = capsys.readouterr().err
     assert f"of {len(data) // 2}" in err and f"{len(got.frames)} frames read" in err
-    assert "unreadable after byte" in err
+    assert "is damaged at byte" in err and "truncated" in err and len(err.splitlines()) == 1
     assert len(list(can.LogReader(str(exported)))) == len(got.frames)
     # the complete cycles before the cut still match the controller
     assert main(["replay", str(cut), "--against-controller"]) == EXIT_PROBLEM
     captured = capsys.readouterr()
-    assert ", 0 differences" in captured.out and "unreadable after byte" in captured.err
+    assert ", 0 differences" in captured.out and "is damaged at byte" in captured.err
 
 
 def test_corrupt_chunk_stops_the_reader(tmp_path: Path) -> None:
