@@ -7,8 +7,9 @@ nothing.
   recorded as a participant records them (:class:`hil.record.FrameRecorder`: the raw frame on
   ``/can/<bus>/frames`` and every signal decoded on ``/can/<bus>/<MESSAGE>``, zstd chunks of
   16 kB), into a file in a temporary directory. Figure: frames per second, best of REPEATS.
-* **Replay-decode**: :func:`hil.replay.read_log` of that file (the streaming reader, CRCs
-  checked, every raw frame rebuilt) and the DBC decode of every frame. Frames per second.
+* **Replay-decode**: :func:`hil.replay.read_log` of that file (the verifying reader of
+  :mod:`hil.log_verify`: every record, CRC, index and statistic checked, every raw frame
+  rebuilt) and the DBC decode of every frame. Frames per second.
 * Against the FD profile's frame rate at 1 kHz: per cycle SYNC_FD, 6 FEEDBACK_FD and 6 UNIT
   (13 frames), plus the six drives' heartbeats at 10 Hz: 13,060 frames/s. Target: recording
   at least 3x that.
@@ -71,7 +72,7 @@ def main() -> None:
     print(f"recording (raw + all signals decoded, zstd):  {rec_rate:>10,.0f} frames/s "
           f"({size / n:.0f} bytes/frame in the file)")  # fmt: skip
     print(f"frames recorded: {recorded} of {n}; read back: {len(contents.frames)}")
-    print(f"replay-decode (streaming read + DBC decode):  {dec_rate:>10,.0f} frames/s")
+    print(f"replay-decode (verified read + DBC decode):   {dec_rate:>10,.0f} frames/s")
     print(f"FD profile at {profile.rate_hz:g} Hz:  {fd_rate:>10,.0f} frames/s "
           f"({FRAMES_PER_CYCLE} per cycle + {HEARTBEATS_PER_S} heartbeats/s)")  # fmt: skip
     print(f"recording / FD frame rate: {rec_rate / fd_rate:.1f}x (target >= {TARGET_RATIO:g}x); "

@@ -193,13 +193,17 @@ def _metadata(f: _Fields) -> Metadata:
     return Metadata(name=name, metadata=f.string_map(f"metadata '{name}'"))
 
 
+_INDEX_ENTRY = struct.Struct("<QQ")  # log time, offset in the chunk's records
+
+
 def _message_index(f: _Fields) -> MessageIndex:
     cid = f.int(2, "the channel id")
     entries = f.sub("the index entries")
-    records = []
-    while entries.pos < entries.end:
-        records.append((entries.int(8, "a log time"), entries.int(8, "an offset")))
-    return MessageIndex(channel_id=cid, records=records)
+    n = entries.end - entries.pos
+    if n % _INDEX_ENTRY.size:
+        raise ValueError(f"index entries of {n} bytes, not a multiple of {_INDEX_ENTRY.size}")
+    raw = entries.data[entries.pos : entries.end]
+    return MessageIndex(channel_id=cid, records=list(_INDEX_ENTRY.iter_unpack(raw)))
 
 
 def _statistics(f: _Fields) -> Statistics:
@@ -339,9 +343,7 @@ class VerifyingReader:
         self.warnings: list[str] = []
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
-        self.counts: dict[int, int] = {}  # messages per channel
-        self._last_time: dict[int, int] = {}
-        self._next_sequence: dict[int, int] = {}
+        self._state: dict[int, list[int]] = {}  # per channel: messages, last log time, sequence
         self._ours = False
         self._first_time: int | None = None
         self._end_time = 0
@@ -349,6 +351,16 @@ class VerifyingReader:
         self._metadata: list[tuple[int, int, str]] = []  # offset, length, name
         self._attachments: list[_Attachment] = []
         self._messages_outside = 0
+
+    @property
+    def counts(self) -> dict[int, int]:
+        """Messages read per channel (channels with none left out)."""
+        return {cid: state[0] for cid, state in self._state.items() if state[0]}
+
+    def _times(self, first: int, last: int) -> None:
+        if self._first_time is None or first < self._first_time:
+            self._first_time = first
+        self._end_time = max(self._end_time, last)
 
     # --- the walk ----------------------------------------------------------------------------
     def read(self) -> Iterator[Metadata | Batch]:
@@ -393,6 +405,7 @@ class VerifyingReader:
                 region = f"the data section, a message outside the chunks at byte {pos}"
                 message = self._message(self.data, body, end, region, pos)
                 self._messages_outside += 1
+                self._times(message.log_time, message.log_time)
                 yield Batch(pos, region, [(self.channels[message.channel_id], message)])
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
                 self._define(self.data, opcode, body, end, "the data section", pos)
@@ -483,6 +496,7 @@ class VerifyingReader:
             raise LogDamage(
                 pos, region, f"channel {channel.id} '{channel.topic}' defined twice, differently"
             )
+        self._state.setdefault(channel.id, [0, 0, 0])
 
     def _message(self, data: bytes, body: int, end: int, region: str, pos: int) -> Message:
         """One Message record: its channel defined, its log time and sequence in order."""
@@ -494,41 +508,34 @@ class VerifyingReader:
                 f"{MESSAGE_HEAD.size} bytes of fixed fields",
             )
         cid, sequence, log_time, publish_time = MESSAGE_HEAD.unpack_from(data, body)
-        channel = self.channels.get(cid)
-        if channel is None:
+        state = self._state.get(cid)
+        if state is None:
             raise LogDamage(
                 pos,
                 region,
                 f"a message on channel {cid}, which no Channel record before it defines",
             )
-        last = self._last_time.get(cid)
-        if last is not None and log_time < last:
+        count, last, expected = state
+        if log_time < last:
             raise LogDamage(
                 pos,
                 region,
-                f"a message on '{channel.topic}' logged at {log_time} ns, before the channel's "
-                f"previous message ({last} ns): messages out of order",
+                f"a message on '{self.channels[cid].topic}' logged at {log_time} ns, before the "
+                f"channel's previous message ({last} ns): messages out of order",
             )
-        self._last_time[cid] = log_time
-        if self._ours:
-            expected = self._next_sequence.get(cid, 0)
-            if sequence != expected:
-                raise LogDamage(
-                    pos,
-                    region,
-                    f"a message on '{channel.topic}' with sequence number {sequence} where "
-                    f"{expected} comes next: "
-                    + (
-                        f"{sequence - expected} messages missing"
-                        if sequence > expected
-                        else "messages out of order or repeated"
-                    ),
-                )
-            self._next_sequence[cid] = sequence + 1
-        self.counts[cid] = self.counts.get(cid, 0) + 1
-        if self._first_time is None or log_time < self._first_time:
-            self._first_time = log_time
-        self._end_time = max(self._end_time, log_time)
+        if self._ours and sequence != expected:
+            raise LogDamage(
+                pos,
+                region,
+                f"a message on '{self.channels[cid].topic}' with sequence number {sequence} "
+                f"where {expected} comes next: "
+                + (
+                    f"{sequence - expected} messages missing"
+                    if sequence > expected
+                    else "messages out of order or repeated"
+                ),
+            )
+        state[0], state[1], state[2] = count + 1, log_time, sequence + 1
         return Message(
             channel_id=cid,
             sequence=sequence,
@@ -616,6 +623,7 @@ class VerifyingReader:
                     f"message times {start_time}-{end_time} ns recorded, its messages are logged "
                     f"{first}-{last} ns",
                 )
+            self._times(first, last)
         self._chunks.append(seen)
         return seen, Batch(pos, region, messages)
 
