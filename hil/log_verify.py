@@ -132,22 +132,22 @@ class _Fields:
         self.pos += n
         return self.data[start : self.pos]
 
-    def int(self, size: int, what: str) -> int:
+    def uint(self, size: int, what: str) -> int:
         return int.from_bytes(self.take(size, what), "little")
 
     def string(self, what: str) -> str:
-        raw = self.take(self.int(4, f"the length of {what}"), what)
+        raw = self.take(self.uint(4, f"the length of {what}"), what)
         try:
             return raw.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise ValueError(f"{what} is not UTF-8 ({exc.reason} at byte {exc.start})") from None
 
     def blob(self, prefix: int, what: str) -> bytes:
-        return self.take(self.int(prefix, f"the length of {what}"), what)
+        return self.take(self.uint(prefix, f"the length of {what}"), what)
 
     def sub(self, what: str) -> _Fields:
         """A length-prefixed (u32) array of fields, read on its own."""
-        n = self.int(4, f"the length of {what}")
+        n = self.uint(4, f"the length of {what}")
         start = self.pos
         self.take(n, what)
         return _Fields(self.data, start, start + n)
@@ -171,15 +171,15 @@ def _header(f: _Fields) -> Header:
 
 
 def _schema(f: _Fields) -> Schema:
-    sid = f.int(2, "the schema id")
+    sid = f.uint(2, "the schema id")
     name = f.string("the schema name")
     encoding = f.string("the schema encoding")
     return Schema(id=sid, name=name, encoding=encoding, data=f.blob(4, "the schema data"))
 
 
 def _channel(f: _Fields) -> Channel:
-    cid = f.int(2, "the channel id")
-    schema_id = f.int(2, "the schema id")
+    cid = f.uint(2, "the channel id")
+    schema_id = f.uint(2, "the schema id")
     topic = f.string("the topic")
     encoding = f.string("the message encoding")
     metadata = f.string_map("the channel metadata")
@@ -197,7 +197,7 @@ _INDEX_ENTRY = struct.Struct("<QQ")  # log time, offset in the chunk's records
 
 
 def _message_index(f: _Fields) -> MessageIndex:
-    cid = f.int(2, "the channel id")
+    cid = f.uint(2, "the channel id")
     entries = f.sub("the index entries")
     n = entries.end - entries.pos
     if n % _INDEX_ENTRY.size:
@@ -207,19 +207,19 @@ def _message_index(f: _Fields) -> MessageIndex:
 
 
 def _statistics(f: _Fields) -> Statistics:
-    message_count = f.int(8, "the message count")
-    schema_count = f.int(2, "the schema count")
-    channel_count = f.int(4, "the channel count")
-    attachment_count = f.int(4, "the attachment count")
-    metadata_count = f.int(4, "the metadata count")
-    chunk_count = f.int(4, "the chunk count")
-    start = f.int(8, "the first log time")
-    end = f.int(8, "the last log time")
+    message_count = f.uint(8, "the message count")
+    schema_count = f.uint(2, "the schema count")
+    channel_count = f.uint(4, "the channel count")
+    attachment_count = f.uint(4, "the attachment count")
+    metadata_count = f.uint(4, "the metadata count")
+    chunk_count = f.uint(4, "the chunk count")
+    start = f.uint(8, "the first log time")
+    end = f.uint(8, "the last log time")
     counts = f.sub("the message counts per channel")
     per_channel: dict[int, int] = {}
     while counts.pos < counts.end:
-        cid = counts.int(2, "a channel id")
-        per_channel[cid] = counts.int(8, f"the message count of channel {cid}")
+        cid = counts.uint(2, "a channel id")
+        per_channel[cid] = counts.uint(8, f"the message count of channel {cid}")
     return Statistics(
         message_count=message_count,
         schema_count=schema_count,
@@ -234,35 +234,35 @@ def _statistics(f: _Fields) -> Statistics:
 
 
 def _chunk_index(f: _Fields) -> ChunkIndex:
-    start = f.int(8, "the first log time")
-    end = f.int(8, "the last log time")
-    offset = f.int(8, "the chunk offset")
-    length = f.int(8, "the chunk length")
+    start = f.uint(8, "the first log time")
+    end = f.uint(8, "the last log time")
+    offset = f.uint(8, "the chunk offset")
+    length = f.uint(8, "the chunk length")
     entries = f.sub("the message index offsets")
     offsets: dict[int, int] = {}
     while entries.pos < entries.end:
-        cid = entries.int(2, "a channel id")
-        offsets[cid] = entries.int(8, f"the message index offset of channel {cid}")
+        cid = entries.uint(2, "a channel id")
+        offsets[cid] = entries.uint(8, f"the message index offset of channel {cid}")
     return ChunkIndex(
         message_start_time=start,
         message_end_time=end,
         chunk_start_offset=offset,
         chunk_length=length,
         message_index_offsets=offsets,
-        message_index_length=f.int(8, "the message index length"),
+        message_index_length=f.uint(8, "the message index length"),
         compression=f.string("the compression"),
-        compressed_size=f.int(8, "the compressed size"),
-        uncompressed_size=f.int(8, "the uncompressed size"),
+        compressed_size=f.uint(8, "the compressed size"),
+        uncompressed_size=f.uint(8, "the uncompressed size"),
     )
 
 
 def _attachment_index(f: _Fields) -> AttachmentIndex:
     return AttachmentIndex(
-        offset=f.int(8, "the attachment offset"),
-        length=f.int(8, "the attachment length"),
-        log_time=f.int(8, "the log time"),
-        create_time=f.int(8, "the create time"),
-        data_size=f.int(8, "the data size"),
+        offset=f.uint(8, "the attachment offset"),
+        length=f.uint(8, "the attachment length"),
+        log_time=f.uint(8, "the log time"),
+        create_time=f.uint(8, "the create time"),
+        data_size=f.uint(8, "the data size"),
         name=f.string("the attachment name"),
         media_type=f.string("the media type"),
     )
@@ -270,25 +270,25 @@ def _attachment_index(f: _Fields) -> AttachmentIndex:
 
 def _metadata_index(f: _Fields) -> MetadataIndex:
     return MetadataIndex(
-        offset=f.int(8, "the metadata offset"),
-        length=f.int(8, "the metadata length"),
+        offset=f.uint(8, "the metadata offset"),
+        length=f.uint(8, "the metadata length"),
         name=f.string("the metadata name"),
     )
 
 
 def _summary_offset(f: _Fields) -> SummaryOffset:
     return SummaryOffset(
-        group_opcode=f.int(1, "the group opcode"),
-        group_start=f.int(8, "the group start"),
-        group_length=f.int(8, "the group length"),
+        group_opcode=f.uint(1, "the group opcode"),
+        group_start=f.uint(8, "the group start"),
+        group_length=f.uint(8, "the group length"),
     )
 
 
 def _footer(f: _Fields) -> Footer:
     return Footer(
-        summary_start=f.int(8, "the summary start"),
-        summary_offset_start=f.int(8, "the summary offset start"),
-        summary_crc=f.int(4, "the summary CRC"),
+        summary_start=f.uint(8, "the summary start"),
+        summary_offset_start=f.uint(8, "the summary offset start"),
+        summary_crc=f.uint(4, "the summary CRC"),
     )
 
 
@@ -350,7 +350,6 @@ class VerifyingReader:
         self._chunks: list[_ChunkSeen] = []
         self._metadata: list[tuple[int, int, str]] = []  # offset, length, name
         self._attachments: list[_Attachment] = []
-        self._messages_outside = 0
 
     @property
     def counts(self) -> dict[int, int]:
@@ -404,7 +403,6 @@ class VerifyingReader:
             elif opcode == Opcode.MESSAGE:
                 region = f"the data section, a message outside the chunks at byte {pos}"
                 message = self._message(self.data, body, end, region, pos)
-                self._messages_outside += 1
                 self._times(message.log_time, message.log_time)
                 yield Batch(pos, region, [(self.channels[message.channel_id], message)])
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
@@ -549,10 +547,10 @@ class VerifyingReader:
         region = f"the data section, chunk {number} (bytes {pos}-{end})"
         f = _Fields(self.data, pos + HEAD.size, end)
         try:
-            start_time = f.int(8, "the first log time")
-            end_time = f.int(8, "the last log time")
-            usize = f.int(8, "the uncompressed size")
-            crc = f.int(4, "the CRC")
+            start_time = f.uint(8, "the first log time")
+            end_time = f.uint(8, "the last log time")
+            usize = f.uint(8, "the uncompressed size")
+            crc = f.uint(4, "the CRC")
             compression = f.string("the compression")
             records = f.blob(8, "the records")
             f.done("the Chunk record")
@@ -669,13 +667,13 @@ class VerifyingReader:
         region = f"the data section, attachment {len(self._attachments) + 1}"
         f = _Fields(self.data, pos + HEAD.size, end)
         try:
-            log_time = f.int(8, "the log time")
-            create_time = f.int(8, "the create time")
+            log_time = f.uint(8, "the log time")
+            create_time = f.uint(8, "the create time")
             name = f.string("the name")
             media_type = f.string("the media type")
             size = len(f.blob(8, "the data"))
             crc_at = f.pos
-            crc = f.int(4, "the CRC")
+            crc = f.uint(4, "the CRC")
             f.done("the Attachment record")
         except ValueError as exc:
             raise LogDamage(pos, region, str(exc)) from None
@@ -694,7 +692,7 @@ class VerifyingReader:
     def _data_end(self, pos: int, end: int) -> None:
         f = _Fields(self.data, pos + HEAD.size, end)
         try:
-            crc = f.int(4, "the data section CRC")
+            crc = f.uint(4, "the data section CRC")
             f.done("the DataEnd record")
         except ValueError as exc:
             raise LogDamage(pos, "the DataEnd record", str(exc)) from None
@@ -772,9 +770,9 @@ class VerifyingReader:
         footer: Footer = self._parse(_footer, pos, end, "the footer")
         if statistics is not None:
             self._check_statistics(*statistics, summary_channels, summary_schemas)
-        self._check_chunk_indexes(chunk_indexes, footer_pos)
-        self._check_metadata_indexes(metadata_indexes, footer_pos)
-        self._check_attachment_indexes(attachment_indexes, footer_pos)
+        self._check_chunk_indexes(chunk_indexes)
+        self._check_metadata_indexes(metadata_indexes)
+        self._check_attachment_indexes(attachment_indexes)
         self._check_offsets(offsets, groups, footer_pos)
         self._check_footer(footer, footer_pos, start, offsets)
         self._closing_magic(end)
@@ -817,7 +815,7 @@ class VerifyingReader:
                     pos, region, f"{recorded} {what} recorded, the data section has {held}"
                 )
 
-    def _check_chunk_indexes(self, indexes: list[tuple[int, ChunkIndex]], footer: int) -> None:
+    def _check_chunk_indexes(self, indexes: list[tuple[int, ChunkIndex]]) -> None:
         if not indexes:
             return  # a writer need not index its chunks (ours always does)
         if len(indexes) != len(self._chunks):
@@ -851,9 +849,7 @@ class VerifyingReader:
                     ),
                 )
 
-    def _check_metadata_indexes(
-        self, indexes: list[tuple[int, MetadataIndex]], footer: int
-    ) -> None:
+    def _check_metadata_indexes(self, indexes: list[tuple[int, MetadataIndex]]) -> None:
         if not indexes:
             return
         if len(indexes) != len(self._metadata):
@@ -873,9 +869,7 @@ class VerifyingReader:
                     f"the metadata record is at byte {offset}, {length} bytes, '{name}'",
                 )
 
-    def _check_attachment_indexes(
-        self, indexes: list[tuple[int, AttachmentIndex]], footer: int
-    ) -> None:
+    def _check_attachment_indexes(self, indexes: list[tuple[int, AttachmentIndex]]) -> None:
         if not indexes:
             return
         if len(indexes) != len(self._attachments):
