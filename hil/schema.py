@@ -9,20 +9,70 @@ default filled in. Nothing is coerced silently except an integer where a float i
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from hil.errors import ConfigError
 
 Schema = Mapping[str, "Field | Schema"]
+Fail = Callable[[str, object, str], Exception]
+"""``fail(field, value, limit)`` -> the exception to raise (:func:`fail` by default)."""
 _REQUIRED = object()
+
+
+def as_number(value: object) -> float | None:
+    """``value`` as a finite float, or None (a bool, a non-number, NaN, inf, an int too
+    large for a float: none is a usable configuration number)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) else None
+
+
+def format_number(x: float) -> str:
+    """A limit as the docs print it: ``1000000`` -> ``1e6``, ``0.5`` -> ``0.5`` (exact:
+    an integer that the short form would round is printed in full)."""
+    if float(x).is_integer() and abs(x) < 1e5:
+        return str(int(x))
+    text = f"{x:.6g}"
+    if float(text) != x:
+        return str(x)
+    mantissa, sep, exponent = text.partition("e")
+    if not sep:
+        return text
+    return f"{mantissa}e{int(exponent)}"
+
+
+def range_text(
+    minimum: float | None,
+    maximum: float | None,
+    *,
+    exclusive_minimum: bool = False,
+    exclusive_maximum: bool = False,
+) -> str:
+    """The range as an interval, e.g. ``(0, 1]``, ``[1, 1e6]``, ``>= 0`` (one bound)."""
+    if minimum is None and maximum is None:
+        return "-"
+    if maximum is None:
+        return f"{'>' if exclusive_minimum else '>='} {format_number(minimum)}"  # type: ignore[arg-type]
+    if minimum is None:
+        return f"{'<' if exclusive_maximum else '<='} {format_number(maximum)}"
+    lo = "(" if exclusive_minimum else "["
+    hi = ")" if exclusive_maximum else "]"
+    return f"{lo}{format_number(minimum)}, {format_number(maximum)}{hi}"
 
 
 @dataclass(frozen=True)
 class Field:
     """One configuration value: its type (``int``, ``float``, ``bool``, ``str``, ``list``),
-    default (omit: required), bounds, allowed choices and a one-line description."""
+    default (omit: required), bounds, allowed choices and a one-line description.
+
+    ``maxlen`` bounds the length of a list. Every number of a configuration file has both
+    bounds: a plausible range, documented in the README's schema tables."""
 
     kind: type
     default: Any = _REQUIRED
@@ -31,19 +81,35 @@ class Field:
     choices: tuple[Any, ...] | None = None
     exclusive_minimum: bool = False
     doc: str = ""
+    exclusive_maximum: bool = False
+    maxlen: int | None = None
 
     @property
     def required(self) -> bool:
         return self.default is _REQUIRED
 
-    def check(self, name: str, value: Any) -> Any:
+    @property
+    def range(self) -> str:
+        """The documented range (:func:`range_text`)."""
+        return range_text(
+            self.minimum,
+            self.maximum,
+            exclusive_minimum=self.exclusive_minimum,
+            exclusive_maximum=self.exclusive_maximum,
+        )
+
+    def check(self, name: str, value: Any, fail: Fail | None = None) -> Any:
+        """``value`` checked (type, choices, bounds) and normalized; ``fail`` builds the
+        refusal (default: this module's :func:`fail`)."""
+        fail = _fail_default if fail is None else fail
         kind = self.kind
         if kind is float:
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise fail(name, value, "must be a number")
-            value = float(value)
-            if not math.isfinite(value):
+            number = as_number(value)
+            if number is None:
                 raise fail(name, value, "must be finite")
+            value = number
         elif kind is int:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise fail(name, value, "must be an integer")
@@ -57,21 +123,54 @@ class Field:
             if not isinstance(value, list | tuple):
                 raise fail(name, value, "must be a list")
             value = list(value)
+            if self.maxlen is not None and len(value) > self.maxlen:
+                raise fail(name, f"<{len(value)} entries>", f"has more than {self.maxlen}")
+            return value
         if self.choices is not None and value not in self.choices:
             raise fail(name, value, f"is not one of {list(self.choices)}")
-        if self.minimum is not None:
-            if self.exclusive_minimum and not value > self.minimum:
-                raise fail(name, value, f"must be > {self.minimum}")
-            if value < self.minimum:
-                raise fail(name, value, f"is below the minimum {self.minimum}")
-        if self.maximum is not None and value > self.maximum:
-            raise fail(name, value, f"is above the maximum {self.maximum}")
+        if kind is int or kind is float:
+            check_range(
+                name,
+                value,
+                self.minimum,
+                self.maximum,
+                exclusive_minimum=self.exclusive_minimum,
+                exclusive_maximum=self.exclusive_maximum,
+                fail=fail,
+            )
         return value
+
+
+def check_range(
+    name: str,
+    value: float,
+    minimum: float | None,
+    maximum: float | None,
+    *,
+    exclusive_minimum: bool = False,
+    exclusive_maximum: bool = False,
+    fail: Fail | None = None,
+) -> None:
+    """Refuse ``value`` outside ``minimum .. maximum`` (the message names the limit)."""
+    fail = _fail_default if fail is None else fail
+    if minimum is not None:
+        if exclusive_minimum and not value > minimum:
+            raise fail(name, value, f"must be > {format_number(minimum)}")
+        if value < minimum:
+            raise fail(name, value, f"is below the minimum {format_number(minimum)}")
+    if maximum is not None:
+        if exclusive_maximum and not value < maximum:
+            raise fail(name, value, f"must be < {format_number(maximum)}")
+        if value > maximum:
+            raise fail(name, value, f"is above the maximum {format_number(maximum)}")
 
 
 def fail(name: str, value: object, limit: str) -> ConfigError:
     """The house error message: field, value, limit."""
     return ConfigError(f"config '{name}': value {value!r} {limit}")
+
+
+_fail_default = fail
 
 
 def validate(data: Mapping[str, Any] | None, schema: Schema, prefix: str = "") -> dict[str, Any]:
@@ -118,9 +217,7 @@ def describe(schema: Schema, prefix: str = "") -> list[str]:
             default = "required" if spec.required else repr(spec.default)
             bounds = ""
             if spec.minimum is not None or spec.maximum is not None:
-                lo = "" if spec.minimum is None else spec.minimum
-                hi = "" if spec.maximum is None else spec.maximum
-                bounds = f" [{lo}..{hi}]"
+                bounds = f" {spec.range}"
             if spec.choices is not None:
                 bounds = f" {list(spec.choices)}"
             lines.append(f"{name} ({spec.kind.__name__}, default {default}{bounds}): {spec.doc}")
