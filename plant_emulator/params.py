@@ -2,7 +2,12 @@
 
 One TOML file is the single source of truth for a platform (geometry, masses, inertias, stroke,
 drive limits, gravity). :func:`load_params` refuses a file with an unknown key, a wrong type or an
-out-of-range value, naming the field, the value and the limit.
+out-of-range value, naming the field, the value and the limit. Every number has a plausible range
+(:data:`RANGES`, the README's table; resolutions and noise relative to the stroke,
+:data:`MEASUREMENT_MAX_FRACTION`), and a geometry whose legs are singular at the home pose
+(Jacobian condition number above ``FK_MAX_CONDITION``) is refused: values the numerics would
+choke on later (a singular matrix, a division by zero) never get past the loader. What the
+file's bytes may be is :func:`hil.config_file.read_toml`'s (UTF-8 TOML, at most 1 MiB).
 
 ``[drive]`` holds the drive model (force limit, lag, measurement) and the CiA 402 behaviour of the
 emulated drives: holding brake (engaged in every state but operation enabled; ``brake_hold_n``,
@@ -14,7 +19,6 @@ watchdogs of operation enabled (``command_timeout_periods``, ``sync_timeout_peri
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,10 +26,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.config_file import read_toml
+from hil.schema import Field, as_number
 from plant_emulator.errors import ParameterError
 
 SCHEMA_VERSION = 1
 DEFAULT_PARAMS_NAME = "paper_platform.toml"
+MAX_SEED = 2**32 - 1
+"""Largest seed of a random generator in a configuration (every seed is an integer >= 0)."""
+MEASUREMENT_MAX_FRACTION = 0.01
+"""A feedback resolution or noise (std) is at most this fraction of the stroke span
+(``stroke.max_length_m - stroke.min_length_m``; per second for the velocity): coarser, and the
+drive would report positions outside the stroke it measures."""
+MAX_TILT_RAD = 1.2
+"""|beta| beyond this is refused (a pose, the home pose): the fixed-axis angles are singular at
+beta = +/- pi/2."""
 
 FloatArray = NDArray[np.float64]
 
@@ -136,6 +151,64 @@ def _fail(field: str, value: object, limit: str) -> ParameterError:
     return ParameterError(f"parameter '{field}': value {value!r} {limit}")
 
 
+def _between(lo: float, hi: float, doc: str, *, above: bool = False, kind: type = float) -> Field:
+    return Field(kind, minimum=lo, maximum=hi, exclusive_minimum=above, doc=doc)
+
+
+# --- ranges -------------------------------------------------------------------------------
+# The plausible range of every number (README "Parameter file"): wide enough for any rig from a
+# bench model to a flight simulator, narrow enough that the numerics stay well conditioned.
+# Arrays: per element, except gravity (its magnitude) and the inertias (principal moments).
+RANGES: dict[str, Field] = {
+    "environment.gravity_m_s2": _between(0.0, 100.0, "magnitude |g|, m/s^2"),
+    "geometry.base_joints_m": _between(-100.0, 100.0, "each coordinate, m"),
+    "geometry.top_joints_m": _between(-100.0, 100.0, "each coordinate, m"),
+    "geometry.home_pose[X,Y,Z]": _between(-100.0, 100.0, "m"),
+    "geometry.home_pose[alpha,gamma]": _between(-math.pi, math.pi, "rad"),
+    "geometry.home_pose[beta]": _between(-MAX_TILT_RAD, MAX_TILT_RAD, "rad"),
+    "platform.mass_kg": _between(1e-3, 1e6, "kg"),
+    "platform.inertia_kg_m2": _between(1e-6, 1e7, "each principal moment, kg m^2"),
+    "leg.lower.mass_kg": _between(1e-3, 1e5, "kg"),
+    "leg.upper.mass_kg": _between(1e-3, 1e5, "kg"),
+    "leg.lower.inertia_kg_m2": _between(0.0, 1e6, "each moment, kg m^2", above=True),
+    "leg.upper.inertia_kg_m2": _between(0.0, 1e6, "each moment, kg m^2", above=True),
+    "leg.lower.com_from_joint_m": _between(0.0, 100.0, "m; <= stroke.min_length_m"),
+    "leg.upper.com_from_joint_m": _between(0.0, 100.0, "m; <= stroke.min_length_m"),
+    "stroke.min_length_m": _between(0.0, 100.0, "m", above=True),
+    "stroke.max_length_m": _between(0.0, 100.0, "m; > stroke.min_length_m", above=True),
+    "drive.force_limit_n": _between(0.0, 1e7, "N; <= the DBC's force_n range", above=True),
+    "drive.force_lag_s": _between(0.0, 1.0, "s"),
+    "drive.position_resolution_m": _between(0.0, math.inf, "m; <= 1 % of the stroke span"),
+    "drive.velocity_resolution_m_s": _between(0.0, math.inf, "m/s; <= 1 % of the span per s"),
+    "drive.position_noise_m": _between(0.0, math.inf, "m; <= 1 % of the stroke span"),
+    "drive.velocity_noise_m_s": _between(0.0, math.inf, "m/s; <= 1 % of the span per s"),
+    "drive.noise_seed": _between(0, MAX_SEED, "seed", kind=int),
+    "drive.brake_hold_n": _between(0.0, 1e7, "N", above=True),
+    "drive.brake_release_s": _between(0.0, 1.0, "s"),
+    "drive.quick_stop_decel_m_s2": _between(0.01, 1000.0, "m/s^2"),
+    "drive.command_timeout_periods": _between(1, 1000, "periods", kind=int),
+    "drive.sync_timeout_periods": _between(1, 1000, "periods", kind=int),
+}
+_RELATIVE = (
+    "drive.position_resolution_m",
+    "drive.velocity_resolution_m_s",
+    "drive.position_noise_m",
+    "drive.velocity_noise_m_s",
+)
+
+
+def _in_range(field: str, value: Any, key: str | None = None) -> Any:
+    """``value`` checked against ``RANGES[key or field]`` (the message names ``field``)."""
+    return RANGES[key or field].check(field, value, _fail)
+
+
+def _elements_in_range(field: str, values: FloatArray, key: str | None = None) -> None:
+    spec = RANGES[key or field]
+    for x in np.asarray(values, dtype=float).ravel():
+        if not spec.minimum <= x <= spec.maximum:  # type: ignore[operator]
+            raise _fail(field, np.asarray(values).tolist(), f"has {x!r} outside {spec.range}")
+
+
 def _check_types(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> None:
     for key in data:
         if key not in schema:
@@ -155,7 +228,7 @@ def _check_types(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> N
         elif kind is float:
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise _fail(field, value, "must be a number")
-            if not math.isfinite(float(value)):
+            if as_number(value) is None:
                 raise _fail(field, value, "must be finite")
         elif kind is int:
             if isinstance(value, bool) or not isinstance(value, int):
@@ -171,7 +244,7 @@ def _check_types(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> N
 def _array(field: str, value: object, shape: tuple[int, ...]) -> FloatArray:
     def ok(v: object, dims: tuple[int, ...]) -> bool:
         if not dims:
-            return not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+            return as_number(v) is not None
         return isinstance(v, list) and len(v) == dims[0] and all(ok(x, dims[1:]) for x in v)
 
     if not ok(value, shape):
@@ -180,19 +253,13 @@ def _array(field: str, value: object, shape: tuple[int, ...]) -> FloatArray:
     return np.asarray(value, dtype=np.float64)
 
 
-def _positive(field: str, value: float, *, allow_zero: bool = False) -> float:
-    if value < 0 or (value == 0 and not allow_zero):
-        limit = "is below the limit 0 (must be >= 0)" if allow_zero else "must be > 0"
-        raise _fail(field, value, limit)
-    return float(value)
-
-
 def _leg_body(field: str, table: dict[str, Any]) -> LegBody:
-    mass = _positive(f"{field}.mass_kg", table["mass_kg"])
+    mass = _in_range(f"{field}.mass_kg", table["mass_kg"])
     inertia = _array(f"{field}.inertia_kg_m2", table["inertia_kg_m2"], (3,))
     ixx, iyy, izz = (float(x) for x in inertia)
     if min(ixx, iyy, izz) <= 0:
         raise _fail(f"{field}.inertia_kg_m2", inertia.tolist(), "must be positive definite")
+    _elements_in_range(f"{field}.inertia_kg_m2", inertia)
     if not math.isclose(ixx, iyy, rel_tol=1e-9):
         raise _fail(
             f"{field}.inertia_kg_m2",
@@ -201,28 +268,22 @@ def _leg_body(field: str, table: dict[str, Any]) -> LegBody:
         )
     if ixx + iyy < izz or izz + ixx < iyy:
         raise _fail(f"{field}.inertia_kg_m2", inertia.tolist(), "violates the triangle inequality")
-    com = _positive(f"{field}.com_from_joint_m", table["com_from_joint_m"], allow_zero=True)
+    com = _in_range(f"{field}.com_from_joint_m", table["com_from_joint_m"])
     return LegBody(mass, ixx, izz, com)
 
 
 def _drive_behaviour(d: dict[str, Any]) -> dict[str, Any]:
     """The optional CiA 402 behaviour keys of ``[drive]`` (present ones validated)."""
     out: dict[str, Any] = {}
-    if "brake_hold_n" in d:
-        out["brake_hold_n"] = _positive("drive.brake_hold_n", d["brake_hold_n"])
-    if "brake_release_s" in d:
-        out["brake_release_s"] = _positive(
-            "drive.brake_release_s", d["brake_release_s"], allow_zero=True
-        )
-    if "quick_stop_decel_m_s2" in d:
-        out["quick_stop_decel_m_s2"] = _positive(
-            "drive.quick_stop_decel_m_s2", d["quick_stop_decel_m_s2"]
-        )
-    for key in ("command_timeout_periods", "sync_timeout_periods"):
+    for key in (
+        "brake_hold_n",
+        "brake_release_s",
+        "quick_stop_decel_m_s2",
+        "command_timeout_periods",
+        "sync_timeout_periods",
+    ):
         if key in d:
-            if d[key] < 1:
-                raise _fail(f"drive.{key}", d[key], "is below the limit 1 (must be >= 1)")
-            out[key] = int(d[key])
+            out[key] = _in_range(f"drive.{key}", d[key])
     if "abort_connection" in d:
         value = d["abort_connection"]
         if value not in ABORT_CONNECTION_OPTIONS:
@@ -240,12 +301,26 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
     _check_types(data, _SCHEMA, "")
     if data["schema_version"] != SCHEMA_VERSION:
         raise _fail("schema_version", data["schema_version"], f"must be {SCHEMA_VERSION}")
+    gravity = _array("environment.gravity_m_s2", data["environment"]["gravity_m_s2"], (3,))
+    g = float(np.linalg.norm(gravity))
+    spec = RANGES["environment.gravity_m_s2"]
+    if g > spec.maximum:  # type: ignore[operator]
+        raise _fail(
+            "environment.gravity_m_s2",
+            gravity.tolist(),
+            f"has the magnitude {g:.6g} m/s^2, above the maximum {spec.maximum:g}",
+        )
     geo = data["geometry"]
     base = _array("geometry.base_joints_m", geo["base_joints_m"], (6, 3))
     top = _array("geometry.top_joints_m", geo["top_joints_m"], (6, 3))
     home = _array("geometry.home_pose", geo["home_pose"], (6,))
+    _elements_in_range("geometry.base_joints_m", base)
+    _elements_in_range("geometry.top_joints_m", top)
+    _elements_in_range("geometry.home_pose", home[:3], "geometry.home_pose[X,Y,Z]")
+    _elements_in_range("geometry.home_pose", home[[3, 5]], "geometry.home_pose[alpha,gamma]")
+    _elements_in_range("geometry.home_pose", home[4:5], "geometry.home_pose[beta]")
     plat = data["platform"]
-    mass = _positive("platform.mass_kg", plat["mass_kg"])
+    mass = _in_range("platform.mass_kg", plat["mass_kg"])
     inertia = _array("platform.inertia_kg_m2", plat["inertia_kg_m2"], (3, 3))
     if not np.allclose(inertia, inertia.T, rtol=0, atol=1e-12 * max(1.0, np.abs(inertia).max())):
         raise _fail("platform.inertia_kg_m2", inertia.tolist(), "must be symmetric")
@@ -256,13 +331,23 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
             inertia.tolist(),
             f"must be positive definite (smallest eigenvalue {eig.min():.6g} <= 0)",
         )
+    _elements_in_range("platform.inertia_kg_m2", eig)
+    if eig.max() > eig.sum() - eig.max() + 1e-9 * eig.max():
+        raise _fail(
+            "platform.inertia_kg_m2",
+            inertia.tolist(),
+            "violates the triangle inequality of its principal moments "
+            f"{np.round(eig, 6).tolist()} (largest <= sum of the other two)",
+        )
     lower = _leg_body("leg.lower", data["leg"]["lower"])
     upper = _leg_body("leg.upper", data["leg"]["upper"])
     stroke = data["stroke"]
-    smin = _positive("stroke.min_length_m", stroke["min_length_m"])
-    smax = float(stroke["max_length_m"])
+    smin = _in_range("stroke.min_length_m", stroke["min_length_m"])
+    smax = _in_range("stroke.max_length_m", stroke["max_length_m"])
     if smax <= smin:
-        raise _fail("stroke.max_length_m", smax, f"must be > stroke.min_length_m ({smin})")
+        raise _fail(
+            "stroke.max_length_m", smax, f"must be > stroke.min_length_m: got {smax} <= {smin}"
+        )
     home_lengths = leg_lengths(base, top, home)
     for i, length in enumerate(home_lengths):
         if not smin <= length <= smax:
@@ -278,28 +363,34 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
                 body.com_from_joint_m,
                 f"exceeds the shortest leg length stroke.min_length_m = {smin}",
             )
+    _check_geometry(base, top, home)
     d = data["drive"]
+    measurement = {key: _in_range(key, d[key.removeprefix("drive.")]) for key in _RELATIVE}
+    span = smax - smin
+    for key, value in measurement.items():
+        limit = MEASUREMENT_MAX_FRACTION * span
+        if value > limit:
+            per = " per second" if key.endswith("_m_s") else ""
+            raise _fail(
+                key,
+                value,
+                f"is above {MEASUREMENT_MAX_FRACTION:.0%} of the stroke span{per} "
+                f"(stroke.max_length_m - stroke.min_length_m = {span:.6g} m): the limit is "
+                f"{limit:.6g}",
+            )
     drive = DriveParams(
-        force_limit_n=_positive("drive.force_limit_n", d["force_limit_n"]),
-        force_lag_s=_positive("drive.force_lag_s", d["force_lag_s"], allow_zero=True),
-        position_resolution_m=_positive(
-            "drive.position_resolution_m", d["position_resolution_m"], allow_zero=True
-        ),
-        velocity_resolution_m_s=_positive(
-            "drive.velocity_resolution_m_s", d["velocity_resolution_m_s"], allow_zero=True
-        ),
-        position_noise_m=_positive(
-            "drive.position_noise_m", d["position_noise_m"], allow_zero=True
-        ),
-        velocity_noise_m_s=_positive(
-            "drive.velocity_noise_m_s", d["velocity_noise_m_s"], allow_zero=True
-        ),
-        noise_seed=int(d["noise_seed"]),
+        force_limit_n=_in_range("drive.force_limit_n", d["force_limit_n"]),
+        force_lag_s=_in_range("drive.force_lag_s", d["force_lag_s"]),
+        position_resolution_m=measurement["drive.position_resolution_m"],
+        velocity_resolution_m_s=measurement["drive.velocity_resolution_m_s"],
+        position_noise_m=measurement["drive.position_noise_m"],
+        velocity_noise_m_s=measurement["drive.velocity_noise_m_s"],
+        noise_seed=_in_range("drive.noise_seed", d["noise_seed"]),
         **_drive_behaviour(d),
     )
     return PlatformParams(
         name=data["name"],
-        gravity_m_s2=_array("environment.gravity_m_s2", data["environment"]["gravity_m_s2"], (3,)),
+        gravity_m_s2=gravity,
         base_joints_m=base,
         top_joints_m=top,
         home_pose=home,
@@ -314,17 +405,34 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
     )
 
 
+def _check_geometry(base: FloatArray, top: FloatArray, home: FloatArray) -> None:
+    """The legs' Jacobian at the home pose must be regular: a singular geometry (coincident
+    joints, a flat or collapsed platform) would make every solve of the dynamics singular."""
+    from plant_emulator.kinematics import FK_MAX_CONDITION, Kinematics
+
+    jac = Kinematics(base, top).jacobian(home)
+    with np.errstate(all="ignore"):
+        cond = float(np.linalg.cond(jac))
+    if not math.isfinite(cond) or cond > FK_MAX_CONDITION:
+        raise _fail(
+            "geometry",
+            f"condition number {cond:.3g}",
+            f"of the legs' Jacobian at geometry.home_pose is above the limit "
+            f"{FK_MAX_CONDITION:.0e}: the joints make a singular platform",
+        )
+
+
+def read_params_file(path: str | Path | None = None) -> dict[str, Any]:
+    """The parsed TOML of a parameter file (``None``: the shipped one), not yet validated;
+    bytes that are not UTF-8 TOML are refused with a :class:`ParameterError`."""
+    p = Path(path) if path is not None else default_params_path()
+    return read_toml(p, "parameter file", error=ParameterError)
+
+
 def load_params(path: str | Path | None = None) -> PlatformParams:
     """Load and validate a parameter file; ``None`` loads the shipped paper platform."""
     p = Path(path) if path is not None else default_params_path()
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ParameterError(f"parameter file '{p}': cannot be read ({exc.strerror})") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParameterError(f"parameter file '{p}': not valid TOML ({exc})") from exc
+    data = read_params_file(p)
     try:
         return params_from_dict(data, source=str(p))
     except ParameterError as exc:

@@ -23,14 +23,12 @@ from plant_emulator import kernel
 from plant_emulator.dynamics import Dynamics, DynamicsTerms
 from plant_emulator.errors import ParameterError, StateError
 from plant_emulator.kinematics import Kinematics, pose_rate_from_twist
-from plant_emulator.params import PlatformParams, load_params
+from plant_emulator.params import MAX_TILT_RAD, PlatformParams, load_params
 
 FloatArray = NDArray[np.float64]
 Integrator = Literal["rk4", "semi-implicit-euler"]
 INTEGRATORS: tuple[str, ...] = ("rk4", "semi-implicit-euler")
 Backend = Literal["compiled", "numpy"]
-MAX_TILT_RAD = 1.2
-"""|beta| beyond this is refused: the fixed-axis angles are singular at beta = +/- pi/2."""
 
 
 def _vector(name: str, value: ArrayLike, size: int) -> FloatArray:

@@ -50,7 +50,10 @@ def test_wrong_type_is_refused() -> None:
 
 def test_negative_mass_is_refused() -> None:
     _refused(
-        lambda d: d["leg"]["lower"].update(mass_kg=-92.11), "leg.lower.mass_kg", "-92.11", "> 0"
+        lambda d: d["leg"]["lower"].update(mass_kg=-92.11),
+        "leg.lower.mass_kg",
+        "-92.11",
+        "minimum 0.001",
     )
 
 
@@ -123,12 +126,12 @@ def test_drive_behaviour_keys_are_optional_with_their_defaults() -> None:
     [
         ("brake_hold_n", 0.0, ("> 0",)),
         ("brake_hold_n", "strong", ("'strong'", "number")),
-        ("brake_release_s", -0.001, ("-0.001", ">= 0")),
-        ("quick_stop_decel_m_s2", -2.0, ("-2.0", "> 0")),
-        ("command_timeout_periods", 0, ("0", "limit 1")),
+        ("brake_release_s", -0.001, ("-0.001", "minimum 0")),
+        ("quick_stop_decel_m_s2", -2.0, ("-2.0", "minimum 0.01")),
+        ("command_timeout_periods", 0, ("0", "minimum 1")),
         ("command_timeout_periods", 2.5, ("2.5", "integer")),
         ("sync_timeout_periods", True, ("True", "integer")),
-        ("sync_timeout_periods", -1, ("-1", "limit 1")),
+        ("sync_timeout_periods", -1, ("-1", "minimum 1")),
         ("abort_connection", "halt", ("'halt'", "fault", "quick_stop")),
         ("abort_connection", 1, ("1", "string")),
     ],
