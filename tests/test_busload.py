@@ -176,8 +176,8 @@ def profile_dict(fd: bool = True) -> dict[str, Any]:
     ("section", "key", "value", "match"),
     [
         ("bus", "bitrate_bit_s", 2_000_000, "bus.bitrate_bit_s.*above"),
-        ("bus", "data_bitrate_bit_s", 500_000, "bus.data_bitrate_bit_s.*below"),
-        ("cycle", "rate_hz", 0, "cycle.rate_hz.*> 0"),
+        ("bus", "data_bitrate_bit_s", 500_000, "bus.data_bitrate_bit_s.*>= bus.bitrate_bit_s"),
+        ("cycle", "rate_hz", 0, "cycle.rate_hz.*minimum 5"),
         ("cycle", "rate_hz", "fast", "cycle.rate_hz.*number"),
         ("cycle", "messages", [], "cycle.messages"),
         ("heartbeat", "staggered", "yes", "heartbeat.staggered.*bool"),

@@ -25,7 +25,7 @@ is ``bus time per cycle * rate``; the design limit is :data:`LOAD_LIMIT` (70 %).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from hil.errors import ConfigError, EncodeError
 from hil.protocol.codec import Protocol
@@ -206,12 +206,13 @@ def _max_rate_hz(profile: Profile, protocol: Protocol, limit: float) -> float:
     # The heartbeats per cycle grow as the rate falls (staggered: 1 from 6 x the heartbeat rate
     # up). Start with the count of a very high rate and lower the rate until the count used for
     # the cycle time is the count at the resulting rate: the rates only decrease.
+    # (dataclasses.replace: these rates are the search's, not a configuration's to validate)
     rate = 1e9
-    heartbeats = heartbeats_per_cycle_worst(profile.replace(rate_hz=rate), len(protocol.legs))
+    heartbeats = heartbeats_per_cycle_worst(replace(profile, rate_hz=rate), len(protocol.legs))
     for _ in range(len(protocol.legs) + 2):
-        _, used, cycle_s = _cycle(profile.replace(rate_hz=rate), protocol)
+        _, used, cycle_s = _cycle(replace(profile, rate_hz=rate), protocol)
         rate = limit / cycle_s
-        heartbeats = heartbeats_per_cycle_worst(profile.replace(rate_hz=rate), len(protocol.legs))
+        heartbeats = heartbeats_per_cycle_worst(replace(profile, rate_hz=rate), len(protocol.legs))
         if heartbeats <= used:
             break
     return rate

@@ -3,7 +3,9 @@
 A profile names messages of the DBC, it never repeats their ids or lengths. Shipped profiles
 live in ``hil/data/profiles/<name>.toml``; :func:`load_profile` takes such a name or a path and
 refuses an unknown key, a wrong type or an out-of-range value, naming the field, the value and
-the limit.
+the limit (every number has a plausible range, :data:`RANGES`; the README's profile table).
+A control rate given on the command line (``--rate-hz``, :meth:`Profile.replace`) is checked
+against the same range.
 
 Schema (version 1)::
 
@@ -26,17 +28,40 @@ Schema (version 1)::
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hil.config_file import read_toml
 from hil.errors import ConfigError
+from hil.schema import Field, as_number
 
 SCHEMA_VERSION = 1
+MIN_NOMINAL_BITRATE_BIT_S = 10_000.0  # the slowest rate CAN controllers commonly support
 MAX_NOMINAL_BITRATE_BIT_S = 1_000_000.0  # ISO 11898: classical CAN and FD arbitration phase
 MAX_DATA_BITRATE_BIT_S = 16_000_000.0  # far beyond today's FD transceivers (5-8 Mbit/s)
+MIN_RATE_HZ = 5.0
+"""Slowest control rate: below it the plant's integration of one period (and the brakes' hold)
+is no longer accurate enough for a 1 t platform (at 1-2 Hz the solves become singular)."""
+MAX_RATE_HZ = 10_000.0
+"""Fastest control rate (the bus budget limits the shipped profiles to about 1.1 kHz)."""
+MAX_MESSAGES = 64
+"""Most entries of ``cycle.messages`` (the shipped profiles have 3 or 4 patterns)."""
+
+RANGES: dict[str, Field] = {
+    "bus.bitrate_bit_s": Field(
+        float, minimum=MIN_NOMINAL_BITRATE_BIT_S, maximum=MAX_NOMINAL_BITRATE_BIT_S
+    ),
+    "bus.data_bitrate_bit_s": Field(
+        float,
+        minimum=MIN_NOMINAL_BITRATE_BIT_S,
+        maximum=MAX_DATA_BITRATE_BIT_S,
+        doc=">= bus.bitrate_bit_s",
+    ),
+    "cycle.rate_hz": Field(float, minimum=MIN_RATE_HZ, maximum=MAX_RATE_HZ),
+    "heartbeat.rate_hz": Field(float, minimum=0.1, maximum=1000.0),
+}
+"""The plausible range of every number of a profile (README, "Bus profiles")."""
 
 _SCHEMA: dict[str, Any] = {
     "schema_version": int,
@@ -79,11 +104,11 @@ class Profile:
         """A copy with overridden rates, validated like a file (``None`` keeps a value)."""
         changes: dict[str, Any] = {}
         if rate_hz is not None:
-            changes["rate_hz"] = _positive("cycle.rate_hz", rate_hz)
+            changes["rate_hz"] = _number("cycle.rate_hz", rate_hz)
         if bitrate_bit_s is not None:
-            changes["bitrate_bit_s"] = float(bitrate_bit_s)
+            changes["bitrate_bit_s"] = _number("bus.bitrate_bit_s", bitrate_bit_s)
             if not self.fd and data_bitrate_bit_s is None:
-                changes["data_bitrate_bit_s"] = float(bitrate_bit_s)
+                changes["data_bitrate_bit_s"] = changes["bitrate_bit_s"]
         if data_bitrate_bit_s is not None:
             if not self.fd:
                 raise _fail(
@@ -91,7 +116,7 @@ class Profile:
                     data_bitrate_bit_s,
                     "is only allowed with bus.fd = true",
                 )
-            changes["data_bitrate_bit_s"] = float(data_bitrate_bit_s)
+            changes["data_bitrate_bit_s"] = _number("bus.data_bitrate_bit_s", data_bitrate_bit_s)
         profile = dataclasses.replace(self, **changes)
         _check_bitrates(profile.fd, profile.bitrate_bit_s, profile.data_bitrate_bit_s)
         return profile
@@ -101,32 +126,29 @@ def _fail(field: str, value: object, limit: str) -> ConfigError:
     return ConfigError(f"profile field '{field}': value {value!r} {limit}")
 
 
-def _positive(field: str, value: object) -> float:
+def _number(field: str, value: object) -> float:
+    """A finite number inside ``RANGES[field]`` (refused naming field, value and limit)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail(field, value, "must be a number")
-    if not math.isfinite(value) or value <= 0:
-        raise _fail(field, value, "must be a finite number > 0")
-    return float(value)
+    if as_number(value) is None:
+        raise _fail(field, value, "must be a finite number")
+    return float(RANGES[field].check(field, value, _fail))
 
 
 def _check_bitrates(fd: bool, bitrate: float, data_bitrate: float) -> None:
-    _positive("bus.bitrate_bit_s", bitrate)
     if bitrate > MAX_NOMINAL_BITRATE_BIT_S:
         raise _fail(
             "bus.bitrate_bit_s", bitrate, f"is above the CAN limit {MAX_NOMINAL_BITRATE_BIT_S:.0f}"
         )
-    _positive("bus.data_bitrate_bit_s", data_bitrate)
+    _number("bus.bitrate_bit_s", bitrate)
     if fd:
         if data_bitrate < bitrate:
             raise _fail(
                 "bus.data_bitrate_bit_s",
                 data_bitrate,
-                f"is below bus.bitrate_bit_s ({bitrate:.0f})",
+                f"must be >= bus.bitrate_bit_s: got {data_bitrate:.0f} < {bitrate:.0f}",
             )
-        if data_bitrate > MAX_DATA_BITRATE_BIT_S:
-            raise _fail(
-                "bus.data_bitrate_bit_s", data_bitrate, f"is above {MAX_DATA_BITRATE_BIT_S:.0f}"
-            )
+        _number("bus.data_bitrate_bit_s", data_bitrate)
 
 
 def _check_keys(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> None:
@@ -146,14 +168,19 @@ def _check_keys(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> No
                 raise _fail(field, value, "must be a table")
             _check_keys(value, kind, field + ".")
         elif kind is float:
-            _positive(field, value)
+            _number(field, value)
         elif kind is bool or kind is str or kind is int:
             if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
                 raise _fail(field, value, f"must be of type {kind.__name__}")
         elif kind is list and (
-            not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value)
+            not isinstance(value, list)
+            or not value
+            or len(value) > MAX_MESSAGES
+            or not all(isinstance(v, str) for v in value)
         ):
-            raise _fail(field, value, "must be a non-empty list of message names")
+            raise _fail(
+                field, value, f"must be a non-empty list of at most {MAX_MESSAGES} message names"
+            )
 
 
 def profile_from_dict(data: dict[str, Any], source: str = "<memory>") -> Profile:
@@ -214,14 +241,7 @@ def load_profile(name_or_path: str | Path) -> Profile:
         if not path.is_file():
             known = ", ".join(shipped_profile_names())
             raise ConfigError(f"profile {text_name!r}: no such shipped profile (known: {known})")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"profile file '{path}': cannot be read ({exc.strerror})") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"profile file '{path}': not valid TOML ({exc})") from exc
+    data = read_toml(path, "profile file")
     try:
         return profile_from_dict(data, source=str(path))
     except ConfigError as exc:
