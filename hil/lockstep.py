@@ -29,7 +29,6 @@ import queue
 import random
 import threading
 import time
-import tomllib
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,12 +49,12 @@ from hil.controllers.base import (
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import HilError
-from hil.protocol.busload import check_budget
 from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
-from hil.protocol.profiles import Profile, load_profile
+from hil.protocol.profiles import Profile
 from hil.protocol.schedule import heartbeat_due
 from hil.record import McapRecorder, record_truth
+from hil.run_config import check_loop_config
 from hil.runlog import RunLog
 from hil.trajectory import JointTable, JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
@@ -66,8 +65,8 @@ from plant_emulator.node import EmulatorNode, TruthHook
 from plant_emulator.params import (
     PlatformParams,
     default_params_path,
-    load_params,
     params_from_dict,
+    read_params_file,
 )
 from plant_emulator.plant import Plant
 
@@ -196,6 +195,12 @@ class LoopConfig:
     kill_controller_at_cycle: int | None = None  # lock-step: the controller process dies here
     dbc_path: Path | None = None  # None: the shipped DBC (any DBC must pass the contract)
 
+    def __post_init__(self) -> None:
+        """Refuse a bad configuration here, before anything is created from it: every number
+        in its range, every file it names, the tables, the cross-field rules
+        (:func:`hil.run_config.check_loop_config`; :func:`prepare` checks again)."""
+        check_loop_config(self)
+
 
 @dataclass
 class RunResult:
@@ -304,40 +309,37 @@ class RunSetup:
         return len(self.desired)
 
 
-def check_run_tables(cfg: LoopConfig) -> None:
-    """Validate the [monitor], [safe_stop] and [faults] tables at start (names field, value,
-    limit); the nodes validate them again when they are built."""
-    from hil.monitor import SCHEMA as MONITOR_SCHEMA
-    from hil.safe_stop import load_config
-    from hil.schema import validate
-
-    validate(cfg.monitor, MONITOR_SCHEMA, "monitor.")
-    load_config(cfg.safe_stop)
-    if cfg.kill_controller_at_cycle is not None and cfg.kill_controller_at_cycle < 0:
-        raise HilError(f"kill_controller_at_cycle: value {cfg.kill_controller_at_cycle} is below 0")
-
-
 RUN_TABLES = ("monitor", "safe_stop", "faults")
 
 
 def load_run_config(path: str | Path) -> dict[str, Any]:
     """A run configuration file: TOML with the tables [monitor], [safe_stop], [faults]
-    (each optional); anything else is refused, naming it."""
+    (each optional); anything else is refused, naming it. The tables' values are validated
+    here too (names the file, the field, the value and the limit); the rules that need the
+    parameter file or the DBC are :class:`LoopConfig`'s."""
+    from hil.config_file import read_toml
+    from hil.errors import ConfigError
+    from hil.monitor import SCHEMA as MONITOR_SCHEMA
+    from hil.safe_stop import load_config
+    from hil.schema import validate
+
     source = Path(path)
-    try:
-        data = tomllib.loads(source.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise HilError(f"run config '{source}': cannot be read ({exc.strerror})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise HilError(f"run config '{source}': not valid TOML ({exc})") from exc
+    data = read_toml(source, "run config")
     for key, value in data.items():
         if key not in RUN_TABLES:
-            raise HilError(
+            raise ConfigError(
                 f"run config '{source}': '{key}' is not a known table "
                 f"(allowed: {', '.join(RUN_TABLES)})"
             )
         if not isinstance(value, dict):
-            raise HilError(f"run config '{source}': '{key}' = {value!r} must be a table")
+            raise ConfigError(f"run config '{source}': '{key}' = {value!r} must be a table")
+    try:
+        validate(data.get("monitor"), MONITOR_SCHEMA, "monitor.")
+        load_config(data.get("safe_stop"))
+        if data.get("faults"):
+            FaultPlan.from_config(data["faults"], period_s=1.0, protocol=Protocol.load())
+    except ConfigError as exc:
+        raise ConfigError(f"run config '{source}': {exc}") from None
     return data
 
 
@@ -345,7 +347,7 @@ def overridden_params(path: str | Path | None, overrides: Mapping[str, object]) 
     """The parameter file at ``path`` (None: the shipped one) with dotted-key ``overrides``,
     validated like any parameter file; a key that is not in the file is refused."""
     source = Path(path) if path is not None else default_params_path()
-    data = tomllib.loads(source.read_text(encoding="utf-8"))
+    data = read_params_file(source)
     for key, value in overrides.items():
         *tables, leaf = key.split(".")
         node: Any = data
@@ -360,13 +362,8 @@ def overridden_params(path: str | Path | None, overrides: Mapping[str, object]) 
 
 def prepare(cfg: LoopConfig) -> RunSetup:
     """Validate the configuration (bus budget included) and derive the run's fixed data."""
-    profile = load_profile(cfg.profile)
-    if cfg.rate_hz is not None:
-        profile = profile.replace(rate_hz=cfg.rate_hz)
-    protocol = Protocol.load(cfg.dbc_path)
-    check_budget(profile, protocol=protocol)
-    check_run_tables(cfg)
-    params = load_params(cfg.params_path)
+    checked = check_loop_config(cfg)
+    profile, protocol, params = checked.profile, checked.protocol, checked.params
     workspace = build_trajectory(cfg)
     kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
     table = JointTrajectory(workspace, kinematics).tabulate(
@@ -375,11 +372,7 @@ def prepare(cfg: LoopConfig) -> RunSetup:
         stroke_m=(params.stroke_min_m, params.stroke_max_m),
     )
     start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
-    if not 0.0 <= cfg.frame_loss < 1.0:
-        raise HilError(f"frame_loss: value {cfg.frame_loss!r} outside 0 .. 1 (a probability)")
-    plant_params = (
-        overridden_params(cfg.params_path, cfg.plant_overrides) if cfg.plant_overrides else None
-    )
+    plant_params = checked.plant_params
     return RunSetup(
         profile,
         protocol,

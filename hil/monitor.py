@@ -42,23 +42,37 @@ from typing import Any
 from hil.schema import Field, validate
 
 REACTIONS = ("warn", "safe_stop", "quick_stop")
+MAX_CYCLES = 100_000
+"""Largest cycle count of a check (100 s at 1 kHz): a bigger one would never trip in a run."""
+MAX_WINDOW_CYCLES = 1_000_000
+ENABLE_HANDSHAKE_CYCLES = 4
+"""SYNCs the enable handshake takes (0..3, README "The controller's lifecycle"): the least
+``enable.timeout_cycles`` with which a platform can ever become active."""
 
 
 def _reaction(default: str = "safe_stop") -> Field:
     return Field(str, default, choices=REACTIONS, doc="what a trip does")
 
 
+def _cycles(default: int, doc: str, minimum: int = 1, maximum: int = MAX_CYCLES) -> Field:
+    return Field(int, default, minimum=minimum, maximum=maximum, doc=doc)
+
+
+def _limit(default: float, maximum: float, doc: str) -> Field:
+    return Field(float, default, minimum=0.0, maximum=maximum, exclusive_minimum=True, doc=doc)
+
+
 def _window(count: int, doc: str) -> dict[str, Field]:
     return {
-        "count": Field(int, count, minimum=1, doc=doc),
-        "window_cycles": Field(int, 1000, minimum=1, doc="sliding window, cycles"),
+        "count": _cycles(count, doc),
+        "window_cycles": _cycles(1000, "sliding window, cycles", maximum=MAX_WINDOW_CYCLES),
         "reaction": _reaction(),
     }
 
 
 SCHEMA: dict[str, Any] = {
     "feedback_timeout": {
-        "cycles": Field(int, 3, minimum=1, doc="consecutive cycles without valid feedback"),
+        "cycles": _cycles(3, "consecutive cycles without valid feedback", maximum=10_000),
         "reaction": _reaction(),
     },
     "counter_jump": _window(3, "alive-counter jumps in the window"),
@@ -68,38 +82,44 @@ SCHEMA: dict[str, Any] = {
     },
     "crc_failure": _window(3, "CRC failures in the window"),
     "stroke": {
-        "margin_m": Field(float, 0.02, minimum=0.0, doc="kept clear of each stroke end, m"),
+        "margin_m": Field(
+            float, 0.02, minimum=0.0, maximum=1.0, doc="kept clear of each stroke end, m"
+        ),
         "reaction": _reaction(),
     },
     "velocity": {
-        "limit_m_s": Field(float, 1.0, minimum=0.0, exclusive_minimum=True, doc="m/s"),
+        "limit_m_s": _limit(1.0, 100.0, "m/s; <= the DBC's velocity_m_s range"),
         "reaction": _reaction(),
     },
     "force": {
-        "cycles": Field(int, 20, minimum=1, doc="consecutive cycles at the drive's force limit"),
+        "cycles": _cycles(20, "consecutive cycles at the drive's force limit"),
         "reaction": _reaction(),
     },
     "tracking": {
-        "limit_m": Field(float, 0.05, minimum=0.0, exclusive_minimum=True, doc="|q - q^d|, m"),
+        "limit_m": _limit(0.05, 10.0, "|q - q^d|, m; <= the stroke span"),
         "reaction": _reaction(),
     },
     "sensor": {
-        "tolerance_m": Field(float, 5e-5, minimum=0.0, exclusive_minimum=True, doc="m"),
-        "cycles": Field(int, 3, minimum=1, doc="consecutive inconsistent cycles"),
+        "tolerance_m": _limit(5e-5, 1.0, "m"),
+        "cycles": _cycles(3, "consecutive inconsistent cycles", maximum=10_000),
         "reaction": _reaction(),
     },
     "non_finite": {"reaction": _reaction("quick_stop")},
     "gains": {
-        "K_r_hat_max": Field(float, 5.0e5, minimum=0.0, exclusive_minimum=True, doc="N s/m"),
-        "D_M_hat_max": Field(float, 10.0, minimum=0.0, exclusive_minimum=True, doc="kg"),
-        "D_C_hat_max": Field(float, 10.0, minimum=0.0, exclusive_minimum=True, doc="kg/s"),
-        "D_G_hat_max": Field(float, 2000.0, minimum=0.0, exclusive_minimum=True, doc="N"),
-        "every_cycles": Field(int, 10, minimum=1, doc="check the gains every N cycles"),
+        "K_r_hat_max": _limit(5.0e5, 1e12, "N s/m"),
+        "D_M_hat_max": _limit(10.0, 1e9, "kg"),
+        "D_C_hat_max": _limit(10.0, 1e9, "kg/s"),
+        "D_G_hat_max": _limit(2000.0, 1e9, "N"),
+        "every_cycles": _cycles(10, "check the gains every N cycles"),
         "reaction": _reaction(),
     },
     "sync_overrun": _window(5, "SYNC overruns in the window"),
     "drive": {"reaction": _reaction()},
-    "enable": {"timeout_cycles": Field(int, 200, minimum=1, doc="cycles to operation enabled")},
+    "enable": {
+        "timeout_cycles": _cycles(
+            200, "cycles to operation enabled", minimum=ENABLE_HANDSHAKE_CYCLES
+        )
+    },
 }
 GAIN_BOUNDS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
 LOSSY_BUS: dict[str, Any] = {"counter_jump": {"reaction": "warn"}}

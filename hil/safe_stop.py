@@ -30,9 +30,12 @@ from hil.controllers.base import Desired
 from hil.schema import Field, validate
 
 SCHEMA: dict[str, Any] = {
-    "decel_m_s2": Field(float, 2.0, minimum=0.0, exclusive_minimum=True, doc="ramp, m/s^2"),
-    "hold_cycles": Field(int, 5, minimum=1, doc="cycles of hold after the ramp"),
-    "quick_stop_timeout_s": Field(float, 0.5, minimum=0.0, doc="s for the drives to brake"),
+    # >= 0.01 m/s^2: from the DBC's fastest 4 m/s the ramp lasts at most 400 s
+    "decel_m_s2": Field(float, 2.0, minimum=0.01, maximum=1000.0, doc="ramp, m/s^2"),
+    "hold_cycles": Field(int, 5, minimum=1, maximum=100_000, doc="cycles of hold after the ramp"),
+    "quick_stop_timeout_s": Field(
+        float, 0.5, minimum=0.0, maximum=60.0, doc="s for the drives to brake"
+    ),
 }
 
 

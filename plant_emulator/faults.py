@@ -93,8 +93,12 @@ from numpy.typing import NDArray
 from hil.errors import ConfigError, EncodeError
 from hil.protocol.cia402 import EmcyCode
 from hil.protocol.codec import Protocol
+from hil.protocol.profiles import MAX_MESSAGES
+from hil.run_config import MAX_RUN_CYCLES
 from hil.schema import Field, fail, validate
 from plant_emulator.errors import StateError
+from plant_emulator.params import MAX_SEED
+from plant_emulator.params import RANGES as PARAM_RANGES
 
 FloatArray = NDArray[np.float64]
 
@@ -267,13 +271,23 @@ class FaultTarget(typing.Protocol):
     def kill(self) -> None: ...
 
 
-# --- configuration ------------------------------------------------------------------------
+# --- configuration ---------------------------------------------------------------------------
+MAX_FAULTS = 1000
+"""Most entries of ``[[faults.fault]]`` in one plan."""
+MAX_DELAY_PERIODS = 1000
+"""Longest delay of a ``delay`` fault (1 s at 1 kHz): a frame held longer is lost in effect."""
 _KIND = Field(str, choices=KINDS, doc="what the fault does")
-_FROM = Field(int, default=0, minimum=0, doc="first cycle it acts on")
-_TO = Field(int, default=None, minimum=0, doc="last cycle it acts on (default: the end)")
+_FROM = Field(int, default=0, minimum=0, maximum=MAX_RUN_CYCLES, doc="first cycle it acts on")
+_TO = Field(
+    int,
+    default=None,
+    minimum=0,
+    maximum=MAX_RUN_CYCLES,
+    doc="last cycle it acts on (default: the end); >= from_cycle",
+)
 _BUS: dict[str, Field] = {
     "kind": _KIND,
-    "messages": Field(list, doc="DBC message names or {leg} patterns"),
+    "messages": Field(list, maxlen=MAX_MESSAGES, doc="DBC message names or {leg} patterns"),
     "direction": Field(str, choices=DIRECTIONS, doc="tx: sent by the emulator, rx: received"),
     "from_cycle": _FROM,
     "to_cycle": _TO,
@@ -282,20 +296,26 @@ _BUS: dict[str, Field] = {
     ),
 }
 _LEG = Field(int, doc="leg (DBC leg number)")
-_EVENT_CYCLE = Field(int, minimum=0, doc="cycle it happens at")
+_EVENT_CYCLE = Field(int, minimum=0, maximum=MAX_RUN_CYCLES, doc="cycle it happens at")
+_MASS = PARAM_RANGES["platform.mass_kg"]
 _SCHEMAS: dict[str, dict[str, Field]] = {
     "drop": _BUS,
     "duplicate": _BUS,
     "corrupt": _BUS,
-    "delay": {**_BUS, "delay_periods": Field(int, minimum=1, doc="periods the frame is late")},
+    "delay": {
+        **_BUS,
+        "delay_periods": Field(
+            int, minimum=1, maximum=MAX_DELAY_PERIODS, doc="periods the frame is late"
+        ),
+    },
     "sensor_stuck": {"kind": _KIND, "leg": _LEG, "from_cycle": _FROM, "to_cycle": _TO},
     "sensor_noise": {
         "kind": _KIND,
         "leg": _LEG,
         "from_cycle": _FROM,
         "to_cycle": _TO,
-        "sigma_m": Field(float, default=0.0, minimum=0.0, doc="position noise, 1 sigma"),
-        "sigma_m_s": Field(float, default=0.0, minimum=0.0, doc="velocity noise, 1 sigma"),
+        "sigma_m": Field(float, default=0.0, minimum=0.0, maximum=1.0, doc="m, 1 sigma"),
+        "sigma_m_s": Field(float, default=0.0, minimum=0.0, maximum=10.0, doc="m/s, 1 sigma"),
     },
     "drive_fault": {
         "kind": _KIND,
@@ -306,15 +326,24 @@ _SCHEMAS: dict[str, dict[str, Field]] = {
     "payload": {
         "kind": _KIND,
         "cycle": _EVENT_CYCLE,
-        "mass_kg": Field(float, default=None, minimum=0.0, exclusive_minimum=True),
-        "mass_factor": Field(float, default=None, minimum=0.0, exclusive_minimum=True),
+        "mass_kg": Field(
+            float, default=None, minimum=_MASS.minimum, maximum=_MASS.maximum, doc="kg"
+        ),
+        "mass_factor": Field(
+            float,
+            default=None,
+            minimum=0.0,
+            maximum=1000.0,
+            exclusive_minimum=True,
+            doc="x the platform mass; the result within platform.mass_kg's range",
+        ),
         "scale_inertia": Field(bool, default=True, doc="scale the inertia with the mass"),
     },
     "kill": {"kind": _KIND, "cycle": _EVENT_CYCLE},
 }
 _PLAN: dict[str, Field] = {
-    "seed": Field(int, default=0, minimum=0, doc="seed of every random decision"),
-    "fault": Field(list, default=[], doc="the faults (array of tables)"),
+    "seed": Field(int, default=0, minimum=0, maximum=MAX_SEED, doc="seed of every random decision"),
+    "fault": Field(list, default=[], maxlen=MAX_FAULTS, doc="the faults (array of tables)"),
 }
 
 
@@ -355,7 +384,11 @@ def _bus_messages(
 def _check_window(prefix: str, values: Mapping[str, Any]) -> None:
     to = values.get("to_cycle")
     if to is not None and to < values["from_cycle"]:
-        raise fail(f"{prefix}to_cycle", to, f"is before from_cycle {values['from_cycle']}")
+        raise fail(
+            f"{prefix}to_cycle",
+            to,
+            f"must be >= from_cycle: got {to} < {values['from_cycle']} (to_cycle is before it)",
+        )
 
 
 def _fault_from_config(

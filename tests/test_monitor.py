@@ -208,7 +208,9 @@ def test_ramp_stops_every_leg_at_the_same_time_within_the_deceleration() -> None
 
 def test_safe_stop_config() -> None:
     assert load_config(None)["decel_m_s2"] == 2.0
-    with pytest.raises(ConfigError, match=r"safe_stop\.decel_m_s2': value 0\.0 must be > 0"):
+    with pytest.raises(
+        ConfigError, match=r"safe_stop\.decel_m_s2': value 0\.0 is below the minimum 0\.01"
+    ):
         load_config({"decel_m_s2": 0.0})
 
 
@@ -217,7 +219,7 @@ def test_schema_fills_defaults_and_names_nested_fields() -> None:
     assert validate({"t": {"x": 1}}, schema) == {"a": 1, "t": {"x": 1.0}}
     with pytest.raises(ConfigError, match=r"'t\.x': missing"):
         validate({}, schema)
-    with pytest.raises(ConfigError, match=r"'t\.x': value 3\.0 is above the maximum 2\.0"):
+    with pytest.raises(ConfigError, match=r"'t\.x': value 3\.0 is above the maximum 2"):
         validate({"t": {"x": 3.0}}, schema)
     with pytest.raises(ConfigError, match=r"'a': value True must be an integer"):
         validate({"a": True, "t": {"x": 1.0}}, schema)
