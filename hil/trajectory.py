@@ -262,6 +262,10 @@ def paper_trajectory(
     return PiecewiseLinearTrajectory(times, poses, blend_s=blend_s, blend_shape=blend_shape)
 
 
+MAX_CSV_BYTES = 64 << 20
+"""Largest trajectory CSV read (64 MiB: about a million rows)."""
+
+
 def load_csv_trajectory(
     path: str | Path,
     *,
@@ -277,11 +281,10 @@ def load_csv_trajectory(
     samples of a smooth path; rates and accelerations by second-order finite differences, all
     three linearly interpolated between rows (:class:`SampledTrajectory`; ``blend_s`` must be 0).
     """
+    from hil.config_file import read_text
+
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise TrajectoryError(f"trajectory file '{p}': cannot be read ({exc.strerror})") from exc
+    text = read_text(p, "trajectory file", error=TrajectoryError, max_bytes=MAX_CSV_BYTES)
     lines = [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
     lines = [(n, line) for n, line in lines if not line.lstrip().startswith("#")]
     if not lines:

@@ -45,6 +45,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, TypeVar
 
 from hil.errors import ConfigError, HilError
+from hil.schema import as_number, format_number
 
 DEFAULT_PERIOD_S = 0.001
 """Control period used when none is given: the 1 kHz cycle of the bridge."""
@@ -315,12 +316,22 @@ POSITIVE = "positive"
 NONNEGATIVE = "nonnegative"
 
 
-def gain(default: float | None, check: str = POSITIVE) -> Any:
-    """Dataclass field for a numeric gain: ``check`` is :data:`POSITIVE` or :data:`NONNEGATIVE`.
+def gain(default: float | None, check: str = POSITIVE, *, maximum: float) -> Any:
+    """Dataclass field for a numeric gain: ``check`` is :data:`POSITIVE` (range
+    ``(0, maximum]``) or :data:`NONNEGATIVE` (``[0, maximum]``); every gain has a plausible
+    ``maximum`` (the README's controller settings table).
 
     ``default=None`` makes the field optional (``None`` until given).
     """
-    return dataclasses.field(default=default, metadata={"check": check})
+    return dataclasses.field(default=default, metadata={"check": check, "maximum": maximum})
+
+
+def gain_range(f: dataclasses.Field[Any]) -> str:
+    """The documented range of a :func:`gain` field, e.g. ``(0, 1e4]``."""
+    from hil.schema import range_text
+
+    positive = f.metadata.get("check", POSITIVE) == POSITIVE
+    return range_text(0.0, f.metadata["maximum"], exclusive_minimum=positive)
 
 
 def choice(default: str, *choices: str) -> Any:
@@ -339,7 +350,7 @@ ConfigT = TypeVar("ConfigT")
 def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, object]) -> ConfigT:
     """Build the frozen config dataclass ``cls`` from a mapping, refusing bad input.
 
-    Unknown keys, non-numbers, non-finite numbers and values outside the field's limit are
+    Unknown keys, non-numbers, non-finite numbers and values outside the field's range are
     refused with a :class:`ControllerConfigError` naming the field, the value and the limit.
     Missing keys take the field's default.
     """
@@ -377,7 +388,7 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
             raise ControllerConfigError(
                 f"{controller} config '{name}': value {value!r} must be a number"
             )
-        if not math.isfinite(value):
+        if as_number(value) is None:
             raise ControllerConfigError(
                 f"{controller} config '{name}': value {value!r} must be finite"
             )
@@ -389,6 +400,12 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
         if check == NONNEGATIVE and value < 0:
             raise ControllerConfigError(
                 f"{controller} config '{name}': value {value!r} is below the limit 0 (must be >= 0)"
+            )
+        maximum = f.metadata.get("maximum")
+        if maximum is not None and value > maximum:
+            raise ControllerConfigError(
+                f"{controller} config '{name}': value {value!r} is above the maximum "
+                f"{format_number(maximum)}"
             )
         values[name] = float(value)
     return cls(**values)

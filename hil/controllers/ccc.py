@@ -59,18 +59,18 @@ BOUNDS_STEP_S = 0.01
 class CccConfig:
     """Fixed gains of (16)-(17); defaults meet (1)-(2) on the paper's platform (module doc)."""
 
-    mu: float = gain(10.0)  # 1/s, (10), (12)
-    Lambda: float = gain(10.0)  # 1/s, (12), (13)
-    K_M: float = gain(731.0)  # kg
-    K_C: float = gain(14.0)  # N s/m
-    D_M: float = gain(100.0)  # kg
-    D_C: float = gain(40.0)  # N s/m
-    K_r: float = gain(5.0e4)  # N s/m
-    K_eps: float = gain(5.0e4)  # N/m
+    mu: float = gain(10.0, maximum=1e4)  # 1/s, (10), (12)
+    Lambda: float = gain(10.0, maximum=1e4)  # 1/s, (12), (13)
+    K_M: float = gain(731.0, maximum=1e6)  # kg
+    K_C: float = gain(14.0, maximum=1e8)  # N s/m
+    D_M: float = gain(100.0, maximum=1e6)  # kg
+    D_C: float = gain(40.0, maximum=1e8)  # N s/m
+    K_r: float = gain(5.0e4, maximum=1e9)  # N s/m
+    K_eps: float = gain(5.0e4, maximum=1e9)  # N/m
     coupling: str = choice("unity", "normalized")
-    q0_m: float | None = gain(None)
+    q0_m: float | None = gain(None, maximum=100.0)
     sign_mode: str = choice("sign", "sat")
-    boundary_layer_m_s: float = gain(0.005)
+    boundary_layer_m_s: float = gain(0.005, maximum=10.0)
 
     def as_fafs(self) -> FafsConfig:
         """The same law as :class:`FafsConfig`: no gravity terms, no adaptation (Remark 10)."""

@@ -72,27 +72,28 @@ class FafsConfig:
     k_r, d_C N s^2/m^3; d_M kg s^2/m^2; d_G N/m.
     """
 
-    mu: float = gain(10.0)  # coupling parameter of (10), (12)
-    Lambda: float = gain(10.0)  # feedback gain of (12), (13)
-    K_M: float = gain(1.0)  # feedforward gain of (18)
-    K_C: float = gain(1.0)
-    K_G: float = gain(300.0)  # gravity compensator of (18), N
+    mu: float = gain(10.0, maximum=1e4)  # coupling parameter of (10), (12)
+    Lambda: float = gain(10.0, maximum=1e4)  # feedback gain of (12), (13)
+    K_M: float = gain(1.0, maximum=1e6)  # feedforward gain of (18)
+    K_C: float = gain(1.0, maximum=1e8)
+    K_G: float = gain(300.0, maximum=1e7)  # gravity compensator of (18), N
     # Adaptation rates of (22), named as the paper's d^M, d^C, d^G (hence the noqa).
-    d_M: float = gain(1.0)  # noqa: N815
-    d_C: float = gain(1.0)  # noqa: N815
-    d_G: float = gain(1.0)  # noqa: N815
-    D_M_0: float = gain(0.8)  # initial estimates D^M_hat(0), D^C_hat(0), D^G_hat(0)
-    D_C_0: float = gain(0.8)
-    D_G_0: float = gain(200.0)
-    k_r: float = gain(200000.0)  # adaptation rate of K_r_hat (22)
-    K_r_0: float = gain(50000.0)  # K_r_hat(0)
-    K_eps: float = gain(50000.0)  # synchronization feedback gain of (18), N/m
+    d_M: float = gain(1.0, maximum=1e9)  # noqa: N815
+    d_C: float = gain(1.0, maximum=1e9)  # noqa: N815
+    d_G: float = gain(1.0, maximum=1e9)  # noqa: N815
+    D_M_0: float = gain(0.8, maximum=1e6)  # initial estimates D^M_hat(0), D^C_hat(0), D^G_hat(0)
+    D_C_0: float = gain(0.8, maximum=1e8)
+    D_G_0: float = gain(200.0, maximum=1e7)
+    k_r: float = gain(200000.0, maximum=1e12)  # adaptation rate of K_r_hat (22)
+    K_r_0: float = gain(50000.0, maximum=1e9)  # K_r_hat(0)
+    K_eps: float = gain(50000.0, maximum=1e9)  # synchronization feedback gain of (18), N/m
     coupling: str = choice("unity", "normalized")
-    q0_m: float | None = gain(None)  # constant of the normalized coupling c_i = q0 / q_i^d
+    # constant of the normalized coupling c_i = q0 / q_i^d, m
+    q0_m: float | None = gain(None, maximum=100.0)
     sign_mode: str = choice("sign", "sat")
     # Width of "sat" in c^-1 r (m/s). Default 0.005: a K^N of ~200 N spread over it is a local
     # gain of ~4e4 N s/m, the order of K_r(0), so the layer roughly doubles the feedback near 0.
-    boundary_layer_m_s: float = gain(0.005)
+    boundary_layer_m_s: float = gain(0.005, maximum=10.0)
 
 
 def parse_config(config: Mapping[str, object]) -> FafsConfig:

@@ -43,13 +43,13 @@ PLATFORM_SHARE_FACTOR = 1.3
 class PidConfig:
     """PID gains and the masses of the gravity preload (defaults: the demo / the paper)."""
 
-    Kp: float = gain(2.0e6)  # N/m
-    Ki: float = gain(1.0e4)  # N/(m s)
-    Kd: float = gain(KD_DEMO)  # N s/m
-    lower_mass_kg: float = gain(92.11, NONNEGATIVE)
-    upper_mass_kg: float = gain(51.81, NONNEGATIVE)
-    platform_mass_kg: float = gain(1216.9, NONNEGATIVE)
-    gravity_m_s2: float = gain(9.81, NONNEGATIVE)  # magnitude
+    Kp: float = gain(2.0e6, maximum=1e10)  # N/m
+    Ki: float = gain(1.0e4, maximum=1e10)  # N/(m s)
+    Kd: float = gain(KD_DEMO, maximum=1e9)  # N s/m
+    lower_mass_kg: float = gain(92.11, NONNEGATIVE, maximum=1e5)
+    upper_mass_kg: float = gain(51.81, NONNEGATIVE, maximum=1e5)
+    platform_mass_kg: float = gain(1216.9, NONNEGATIVE, maximum=1e6)
+    gravity_m_s2: float = gain(9.81, NONNEGATIVE, maximum=100.0)  # magnitude
 
     @property
     def preload_n(self) -> float:
