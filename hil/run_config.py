@@ -7,6 +7,9 @@ every file it names (bus profile, DBC, parameter file), the ``[monitor]``, ``[sa
 
 * ``duration_s x rate_hz <= MAX_RUN_CYCLES`` (the run's tables are per cycle) and
   ``duration_s >= 1 / rate_hz`` (at least one control cycle);
+* the plant's substep ``1 / (rate_hz x substeps) <= MAX_SUBSTEP_S`` (longer, and a braked
+  platform's integration diverges: measured, runs at 6-7 Hz with one substep end in a
+  singular constraint system);
 * ``drive.force_limit_n`` at most what the DBC's ``force_n`` signal carries, and the stroke
   inside the DBC's ``position_m`` range (the drives must be able to report every length);
 * ``monitor.velocity.limit_m_s`` at most the DBC's ``velocity_m_s`` range (a faster leg cannot
@@ -23,6 +26,7 @@ README's schema tables.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -44,6 +48,8 @@ MAX_RUN_CYCLES = 600_000
 """Most control cycles of one run (duration x rate: 10 min at 1 kHz). The run keeps per-cycle
 tables (the desired trajectory, the log), about 2 kB per cycle: 600 000 cycles are about 1.2 GB."""
 MAX_SUBSTEPS = 100
+MAX_SUBSTEP_S = 0.1
+"""Longest plant integration substep, s (5 Hz with the default 2 substeps is the limit)."""
 MAX_BLEND_S = 10.0
 
 OPTIONS = {
@@ -144,6 +150,15 @@ def check_loop_config(cfg: LoopConfig) -> CheckedConfig:
             "duration_s",
             cfg.duration_s,
             f"must be >= one control period 1 / rate_hz = {profile.period_s:g} s",
+        )
+    substep_s = profile.period_s / cfg.substeps
+    if substep_s > MAX_SUBSTEP_S:
+        raise _fail(
+            "substeps",
+            cfg.substeps,
+            f"at {profile.rate_hz:g} Hz gives a plant substep of {substep_s:.4g} s: "
+            f"1 / (rate_hz x substeps) must be <= {MAX_SUBSTEP_S:g} s (use --substeps "
+            f"{math.ceil(profile.period_s / MAX_SUBSTEP_S - 1e-9)} or more)",
         )
     protocol = Protocol.load(cfg.dbc_path)
     check_budget(profile, protocol=protocol)

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from plant_emulator import kernel
 from plant_emulator.dynamics import Dynamics
+from plant_emulator.errors import StateError
 from plant_emulator.kinematics import rotation
 
 FloatArray = NDArray[np.float64]
@@ -427,10 +428,17 @@ class LegConstraints:
         a_bb = self._a_bb[:count, :count]
         rhs = self._rhs[:count]
         caps = self._caps[:count]
-        lam = np.linalg.solve(a_bb, rhs)
-        capped = self._no_cap
-        if not _within_caps(lam, caps, count):  # a brake slips: the active-set solve
-            lam, capped = _capped_solve(a_bb, rhs, caps)
+        try:
+            lam = np.linalg.solve(a_bb, rhs)
+            capped = self._no_cap
+            if not _within_caps(lam, caps, count):  # a brake slips: the active-set solve
+                lam, capped = _capped_solve(a_bb, rhs, caps)
+        except np.linalg.LinAlgError as exc:  # a diverged state, not a user-facing traceback
+            raise StateError(
+                f"brakes: the constraint system of {count} held leg(s) is singular at pose "
+                f"{np.round(pose, 6).tolist()}: the plant's state diverged (control period "
+                "or plant substep too long for this platform?)"
+            ) from exc
         _apply_constraint(
             lam, capped, count, self._legs, self._mode, self.constraint_n, self.slipping,
             self._forces,
