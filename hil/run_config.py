@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 from hil.errors import ConfigError
 from hil.protocol.profiles import RANGES as PROFILE_RANGES
-from hil.schema import Field
+from hil.schema import Field, show
 from plant_emulator.params import MAX_SEED
 
 if TYPE_CHECKING:
@@ -79,7 +79,7 @@ FIELDS: dict[str, Field] = {
 def _fail(field: str, value: object, limit: str) -> ConfigError:
     option = OPTIONS.get(field)
     label = f"config '{field}'" + (f" ({option})" if option else "")
-    return ConfigError(f"{label}: value {value!r} {limit}")
+    return ConfigError(f"{label}: value {show(value)} {limit}")
 
 
 @dataclass(frozen=True)

@@ -34,8 +34,10 @@ def as_number(value: object) -> float | None:
 
 
 def format_number(x: float) -> str:
-    """A limit as the docs print it: ``1000000`` -> ``1e6``, ``0.5`` -> ``0.5`` (exact:
-    an integer that the short form would round is printed in full)."""
+    """A limit as the docs print it: ``1000000`` -> ``1e6``, ``0.5`` -> ``0.5``, ``math.pi``
+    -> ``pi`` (exact: a number that the short form would round is printed in full)."""
+    if abs(x) == math.pi:
+        return "-pi" if x < 0 else "pi"
     if float(x).is_integer() and abs(x) < 1e5:
         return str(int(x))
     text = f"{x:.6g}"
@@ -165,9 +167,16 @@ def check_range(
             raise fail(name, value, f"is above the maximum {format_number(maximum)}")
 
 
+def show(value: object, limit: int = 60) -> str:
+    """``repr(value)`` for a message, cut to ``limit`` characters (a 400-digit integer or a
+    6 x 3 array stays readable on one line)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 5]}...{text[-2:]}"
+
+
 def fail(name: str, value: object, limit: str) -> ConfigError:
     """The house error message: field, value, limit."""
-    return ConfigError(f"config '{name}': value {value!r} {limit}")
+    return ConfigError(f"config '{name}': value {show(value)} {limit}")
 
 
 _fail_default = fail

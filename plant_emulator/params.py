@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.config_file import read_toml
-from hil.schema import Field, as_number
+from hil.schema import Field, as_number, format_number, show
 from plant_emulator.errors import ParameterError
 
 SCHEMA_VERSION = 1
@@ -148,7 +148,7 @@ _OPTIONAL: frozenset[str] = frozenset(
 
 
 def _fail(field: str, value: object, limit: str) -> ParameterError:
-    return ParameterError(f"parameter '{field}': value {value!r} {limit}")
+    return ParameterError(f"parameter '{field}': value {show(value, 200)} {limit}")
 
 
 def _between(lo: float, hi: float, doc: str, *, above: bool = False, kind: type = float) -> Field:
@@ -176,14 +176,14 @@ RANGES: dict[str, Field] = {
     "leg.upper.com_from_joint_m": _between(0.0, 100.0, "m; <= stroke.min_length_m"),
     "stroke.min_length_m": _between(0.0, 100.0, "m", above=True),
     "stroke.max_length_m": _between(0.0, 100.0, "m; > stroke.min_length_m", above=True),
-    "drive.force_limit_n": _between(0.0, 1e7, "N; <= the DBC's force_n range", above=True),
+    "drive.force_limit_n": _between(1.0, 1e7, "N; <= the DBC's force_n range"),
     "drive.force_lag_s": _between(0.0, 1.0, "s"),
     "drive.position_resolution_m": _between(0.0, math.inf, "m; <= 1 % of the stroke span"),
     "drive.velocity_resolution_m_s": _between(0.0, math.inf, "m/s; <= 1 % of the span per s"),
     "drive.position_noise_m": _between(0.0, math.inf, "m; <= 1 % of the stroke span"),
     "drive.velocity_noise_m_s": _between(0.0, math.inf, "m/s; <= 1 % of the span per s"),
     "drive.noise_seed": _between(0, MAX_SEED, "seed", kind=int),
-    "drive.brake_hold_n": _between(0.0, 1e7, "N", above=True),
+    "drive.brake_hold_n": _between(1.0, 1e7, "N"),
     "drive.brake_release_s": _between(0.0, 1.0, "s"),
     "drive.quick_stop_decel_m_s2": _between(0.01, 1000.0, "m/s^2"),
     "drive.command_timeout_periods": _between(1, 1000, "periods", kind=int),
@@ -202,11 +202,13 @@ def _in_range(field: str, value: Any, key: str | None = None) -> Any:
     return RANGES[key or field].check(field, value, _fail)
 
 
-def _elements_in_range(field: str, values: FloatArray, key: str | None = None) -> None:
+def _elements_in_range(field: str, values: NDArray[Any], key: str | None = None) -> None:
     spec = RANGES[key or field]
     for x in np.asarray(values, dtype=float).ravel():
         if not spec.minimum <= x <= spec.maximum:  # type: ignore[operator]
-            raise _fail(field, np.asarray(values).tolist(), f"has {x!r} outside {spec.range}")
+            raise _fail(
+                field, np.asarray(values).tolist(), f"has {float(x)!r} outside {spec.range}"
+            )
 
 
 def _check_types(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> None:
@@ -303,12 +305,12 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
         raise _fail("schema_version", data["schema_version"], f"must be {SCHEMA_VERSION}")
     gravity = _array("environment.gravity_m_s2", data["environment"]["gravity_m_s2"], (3,))
     g = float(np.linalg.norm(gravity))
-    spec = RANGES["environment.gravity_m_s2"]
-    if g > spec.maximum:  # type: ignore[operator]
+    g_max = float(RANGES["environment.gravity_m_s2"].maximum)  # type: ignore[arg-type]
+    if g > g_max:
         raise _fail(
             "environment.gravity_m_s2",
             gravity.tolist(),
-            f"has the magnitude {g:.6g} m/s^2, above the maximum {spec.maximum:g}",
+            f"has the magnitude {g:.6g} m/s^2, above the maximum {format_number(g_max)}",
         )
     geo = data["geometry"]
     base = _array("geometry.base_joints_m", geo["base_joints_m"], (6, 3))
@@ -414,11 +416,10 @@ def _check_geometry(base: FloatArray, top: FloatArray, home: FloatArray) -> None
     with np.errstate(all="ignore"):
         cond = float(np.linalg.cond(jac))
     if not math.isfinite(cond) or cond > FK_MAX_CONDITION:
-        raise _fail(
-            "geometry",
-            f"condition number {cond:.3g}",
-            f"of the legs' Jacobian at geometry.home_pose is above the limit "
-            f"{FK_MAX_CONDITION:.0e}: the joints make a singular platform",
+        raise ParameterError(
+            f"parameter 'geometry': the legs' Jacobian at geometry.home_pose has the condition "
+            f"number {cond:.3g}, above the limit {FK_MAX_CONDITION:.0e}: the joints make a "
+            "singular platform (coincident joints, or a flat or collapsed one)"
         )
 
 

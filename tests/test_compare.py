@@ -108,7 +108,7 @@ def test_noise_override_and_unknown_keys(params: PlatformParams) -> None:
     assert noisy.plant_params.drive.velocity_noise_m_s == 1e-5
     with pytest.raises(ParameterError, match=r"platform\.mass_typo"):
         prepare(LoopConfig(plant_overrides={"platform.mass_typo": 1.0}))
-    with pytest.raises(ParameterError, match="below the minimum 0.001"):
+    with pytest.raises(ParameterError, match=r"below the minimum 0\.001"):
         prepare(LoopConfig(plant_overrides={"platform.mass_kg": -1.0}))
 
 

@@ -124,7 +124,7 @@ def test_drive_behaviour_keys_are_optional_with_their_defaults() -> None:
 @pytest.mark.parametrize(
     ("key", "value", "fragments"),
     [
-        ("brake_hold_n", 0.0, ("> 0",)),
+        ("brake_hold_n", 0.0, ("minimum 1",)),
         ("brake_hold_n", "strong", ("'strong'", "number")),
         ("brake_release_s", -0.001, ("-0.001", "minimum 0")),
         ("quick_stop_decel_m_s2", -2.0, ("-2.0", "minimum 0.01")),

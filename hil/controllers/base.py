@@ -45,7 +45,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, TypeVar
 
 from hil.errors import ConfigError, HilError
-from hil.schema import as_number, format_number
+from hil.schema import as_number, format_number, show
 
 DEFAULT_PERIOD_S = 0.001
 """Control period used when none is given: the 1 kHz cycle of the bridge."""
@@ -371,7 +371,7 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
         if f.metadata.get("text"):
             if not isinstance(value, str):
                 raise ControllerConfigError(
-                    f"{controller} config '{name}': value {value!r} must be a string"
+                    f"{controller} config '{name}': value {show(value)} must be a string"
                 )
             values[name] = value
             continue
@@ -379,32 +379,33 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
             allowed = f.metadata["choices"]
             if value not in allowed:
                 raise ControllerConfigError(
-                    f"{controller} config '{name}': value {value!r} is not one of {allowed}"
+                    f"{controller} config '{name}': value {show(value)} is not one of {allowed}"
                 )
             values[name] = value
             continue
         check = f.metadata.get("check", POSITIVE)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} must be a number"
+                f"{controller} config '{name}': value {show(value)} must be a number"
             )
         if as_number(value) is None:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} must be finite"
+                f"{controller} config '{name}': value {show(value)} must be finite"
             )
         if check == POSITIVE and value <= 0:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} is at or below the limit 0 "
+                f"{controller} config '{name}': value {show(value)} is at or below the limit 0 "
                 "(must be > 0)"
             )
         if check == NONNEGATIVE and value < 0:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} is below the limit 0 (must be >= 0)"
+                f"{controller} config '{name}': value {show(value)} is below the limit 0 "
+                "(must be >= 0)"
             )
         maximum = f.metadata.get("maximum")
         if maximum is not None and value > maximum:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} is above the maximum "
+                f"{controller} config '{name}': value {show(value)} is above the maximum "
                 f"{format_number(maximum)}"
             )
         values[name] = float(value)

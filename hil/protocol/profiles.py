@@ -34,7 +34,7 @@ from typing import Any
 
 from hil.config_file import read_toml
 from hil.errors import ConfigError
-from hil.schema import Field, as_number
+from hil.schema import Field, as_number, show
 
 SCHEMA_VERSION = 1
 MIN_NOMINAL_BITRATE_BIT_S = 10_000.0  # the slowest rate CAN controllers commonly support
@@ -123,7 +123,7 @@ class Profile:
 
 
 def _fail(field: str, value: object, limit: str) -> ConfigError:
-    return ConfigError(f"profile field '{field}': value {value!r} {limit}")
+    return ConfigError(f"profile field '{field}': value {show(value)} {limit}")
 
 
 def _number(field: str, value: object) -> float:
@@ -131,7 +131,7 @@ def _number(field: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail(field, value, "must be a number")
     if as_number(value) is None:
-        raise _fail(field, value, "must be a finite number")
+        raise _fail(field, value, "must be finite")
     return float(RANGES[field].check(field, value, _fail))
 
 
