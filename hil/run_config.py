@@ -45,8 +45,9 @@ if TYPE_CHECKING:
 MAX_DURATION_S = 3600.0
 """Longest run, s."""
 MAX_RUN_CYCLES = 600_000
-"""Most control cycles of one run (duration x rate: 10 min at 1 kHz). The run keeps per-cycle
-tables (the desired trajectory, the log), about 2 kB per cycle: 600 000 cycles are about 1.2 GB."""
+"""Most control cycles of one run (duration x rate: 10 min at 1 kHz). The run keeps tables per
+cycle (the desired trajectory, the log): ``prepare()`` alone held 67 MB for 60 001 cycles
+(tracemalloc, 60 s at 1 kHz), so the limit keeps a run's tables below about a gigabyte."""
 MAX_SUBSTEPS = 100
 MAX_SUBSTEP_S = 0.1
 """Longest plant integration substep, s (5 Hz with the default 2 substeps is the limit)."""
