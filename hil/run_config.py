@@ -27,9 +27,11 @@ README's schema tables.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from hil.errors import ConfigError
 from hil.protocol.profiles import RANGES as PROFILE_RANGES
@@ -114,8 +116,13 @@ def check_fields(cfg: LoopConfig) -> None:
     if cfg.initial_pose is not None:
         from hil.schema import as_number
 
-        pose = list(cfg.initial_pose)
-        if len(pose) != 6 or any(as_number(v) is None for v in pose):
+        pose = cfg.initial_pose
+        if (
+            isinstance(pose, str | bytes)
+            or not isinstance(pose, Sequence | np.ndarray)
+            or len(pose) != 6
+            or any(as_number(v) is None for v in pose)
+        ):
             raise _fail("initial_pose", pose, "must be 6 finite numbers (X Y Z alpha beta gamma)")
 
 

@@ -304,7 +304,8 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
     if data["schema_version"] != SCHEMA_VERSION:
         raise _fail("schema_version", data["schema_version"], f"must be {SCHEMA_VERSION}")
     gravity = _array("environment.gravity_m_s2", data["environment"]["gravity_m_s2"], (3,))
-    g = float(np.linalg.norm(gravity))
+    with np.errstate(over="ignore"):  # 1e308 components: an inf magnitude, refused below
+        g = float(np.linalg.norm(gravity))
     g_max = float(RANGES["environment.gravity_m_s2"].maximum)  # type: ignore[arg-type]
     if g > g_max:
         raise _fail(

@@ -367,9 +367,10 @@ _GAIN_CASES = [
     for case, value, says in _bad_values(
         Field(
             float,
-            minimum=0.0,
+            minimum=f.metadata.get("minimum", 0.0),
             maximum=f.metadata["maximum"],
-            exclusive_minimum=f.metadata.get("check") != "nonnegative",
+            exclusive_minimum="minimum" not in f.metadata
+            and f.metadata.get("check") != "nonnegative",
         )
     )
 ]

@@ -143,12 +143,13 @@ class AsConfig:
     K_e: float = gain(5.0e4, maximum=1e9)  # N/m, synchronization feedback (Table 1)
     mu: float = gain(10.0, maximum=1e4)  # 1/s, coupling parameter of (10), (12)
     Lambda: float = gain(10.0, maximum=1e4)  # 1/s, of (12), (13)
-    theta_p_0: float = gain(1000.0, maximum=1e6)  # kg, theta_hat(0) (Section 4)
-    theta_u_0: float = gain(40.0, maximum=1e5)  # kg
-    theta_l_0: float = gain(80.0, maximum=1e5)  # kg
-    p_0: float = gain(1.0e-4, maximum=1.0)  # 1/(N^2 s): P(0) = p_0 I (on theta / theta_hat(0))
+    theta_p_0: float = gain(1000.0, maximum=1e6, minimum=1e-3)  # kg, theta_hat(0) (Section 4)
+    theta_u_0: float = gain(40.0, maximum=1e5, minimum=1e-3)  # kg
+    theta_l_0: float = gain(80.0, maximum=1e5, minimum=1e-3)  # kg
+    # 1/(N^2 s): P(0) = p_0 I (on theta / theta_hat(0))
+    p_0: float = gain(1.0e-4, maximum=1.0, minimum=1e-12)
     # 1/(N^2 s): bound of ||P|| in lambda = lambda_0 (1 - ||P||/k_0)
-    k_0: float = gain(1.0e-3, maximum=1.0)
+    k_0: float = gain(1.0e-3, maximum=1.0, minimum=1e-12)
     lambda_0: float = gain(0.5, maximum=1e3)  # 1/s, forgetting rate
     k_track: float = gain(100.0, NONNEGATIVE, maximum=1e6)  # N s/m, weight of r in the adaptation
     params_path: str = text("")  # the model's parameter file ("": the shipped platform)

@@ -316,20 +316,32 @@ POSITIVE = "positive"
 NONNEGATIVE = "nonnegative"
 
 
-def gain(default: float | None, check: str = POSITIVE, *, maximum: float) -> Any:
+def gain(
+    default: float | None,
+    check: str = POSITIVE,
+    *,
+    maximum: float,
+    minimum: float | None = None,
+) -> Any:
     """Dataclass field for a numeric gain: ``check`` is :data:`POSITIVE` (range
     ``(0, maximum]``) or :data:`NONNEGATIVE` (``[0, maximum]``); every gain has a plausible
-    ``maximum`` (the README's controller settings table).
+    ``maximum`` (the README's controller settings table), and a gain that is divided by (or
+    inverted) a ``minimum`` > 0 instead (range ``[minimum, maximum]``).
 
     ``default=None`` makes the field optional (``None`` until given).
     """
-    return dataclasses.field(default=default, metadata={"check": check, "maximum": maximum})
+    metadata: dict[str, Any] = {"check": check, "maximum": maximum}
+    if minimum is not None:
+        metadata["minimum"] = minimum
+    return dataclasses.field(default=default, metadata=metadata)
 
 
 def gain_range(f: dataclasses.Field[Any]) -> str:
     """The documented range of a :func:`gain` field, e.g. ``(0, 1e4]``."""
     from hil.schema import range_text
 
+    if "minimum" in f.metadata:
+        return range_text(f.metadata["minimum"], f.metadata["maximum"])
     positive = f.metadata.get("check", POSITIVE) == POSITIVE
     return range_text(0.0, f.metadata["maximum"], exclusive_minimum=positive)
 
@@ -401,6 +413,12 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
             raise ControllerConfigError(
                 f"{controller} config '{name}': value {show(value)} is below the limit 0 "
                 "(must be >= 0)"
+            )
+        minimum = f.metadata.get("minimum")
+        if minimum is not None and value < minimum:
+            raise ControllerConfigError(
+                f"{controller} config '{name}': value {show(value)} is below the minimum "
+                f"{format_number(minimum)}"
             )
         maximum = f.metadata.get("maximum")
         if maximum is not None and value > maximum:

@@ -70,7 +70,7 @@ class CccConfig:
     coupling: str = choice("unity", "normalized")
     q0_m: float | None = gain(None, maximum=100.0)
     sign_mode: str = choice("sign", "sat")
-    boundary_layer_m_s: float = gain(0.005, maximum=10.0)
+    boundary_layer_m_s: float = gain(0.005, maximum=10.0, minimum=1e-9)
 
     def as_fafs(self) -> FafsConfig:
         """The same law as :class:`FafsConfig`: no gravity terms, no adaptation (Remark 10)."""

@@ -93,7 +93,7 @@ class FafsConfig:
     sign_mode: str = choice("sign", "sat")
     # Width of "sat" in c^-1 r (m/s). Default 0.005: a K^N of ~200 N spread over it is a local
     # gain of ~4e4 N s/m, the order of K_r(0), so the layer roughly doubles the feedback near 0.
-    boundary_layer_m_s: float = gain(0.005, maximum=10.0)
+    boundary_layer_m_s: float = gain(0.005, maximum=10.0, minimum=1e-9)
 
 
 def parse_config(config: Mapping[str, object]) -> FafsConfig:
