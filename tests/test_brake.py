@@ -172,3 +172,29 @@ def test_with_every_leg_free_the_constraint_path_is_off(
         a.advance(PERIOD_S)
         b.advance(PERIOD_S)
     assert np.array_equal(a.plant.pose, b.plant.pose)
+
+
+def test_a_diverged_braked_plant_is_a_state_error_not_a_linalg_traceback(
+    params: PlatformParams,
+) -> None:
+    """A substep of 0.5 s (beyond the run's limit of 0.1 s, hil.run_config.MAX_SUBSTEP_S) lets
+    a braked, moving platform diverge until the brakes' system is singular: that is a
+    StateError (one line at the command line), not numpy's LinAlgError. At 0.1 s it holds."""
+    from hil.run_config import MAX_SUBSTEP_S
+    from plant_emulator.errors import StateError
+
+    twist = [0.0, 0.0, 0.3, 0.1, 0.0, 0.0]
+    diverging = Plant(params, substeps=1)
+    diverging.set_state(params.home_pose, twist)
+    dp = DrivenPlant(diverging, LegDrives(params.drive))
+    _brake_all(dp)
+    with pytest.raises(StateError, match="brakes: the constraint system of 6 held leg"):
+        for _ in range(50):
+            dp.advance(0.5)
+    holding = Plant(params, substeps=1)
+    holding.set_state(params.home_pose, twist)
+    dp = DrivenPlant(holding, LegDrives(params.drive))
+    _brake_all(dp)
+    for _ in range(50):
+        dp.advance(MAX_SUBSTEP_S)
+    assert np.allclose(holding.twist, 0.0, atol=1e-6)
