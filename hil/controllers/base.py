@@ -45,6 +45,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, TypeVar
 
 from hil.errors import ConfigError, HilError
+from hil.schema import as_number, format_number, show
 
 DEFAULT_PERIOD_S = 0.001
 """Control period used when none is given: the 1 kHz cycle of the bridge."""
@@ -315,12 +316,34 @@ POSITIVE = "positive"
 NONNEGATIVE = "nonnegative"
 
 
-def gain(default: float | None, check: str = POSITIVE) -> Any:
-    """Dataclass field for a numeric gain: ``check`` is :data:`POSITIVE` or :data:`NONNEGATIVE`.
+def gain(
+    default: float | None,
+    check: str = POSITIVE,
+    *,
+    maximum: float,
+    minimum: float | None = None,
+) -> Any:
+    """Dataclass field for a numeric gain: ``check`` is :data:`POSITIVE` (range
+    ``(0, maximum]``) or :data:`NONNEGATIVE` (``[0, maximum]``); every gain has a plausible
+    ``maximum`` (the README's controller settings table), and a gain that is divided by (or
+    inverted) a ``minimum`` > 0 instead (range ``[minimum, maximum]``).
 
     ``default=None`` makes the field optional (``None`` until given).
     """
-    return dataclasses.field(default=default, metadata={"check": check})
+    metadata: dict[str, Any] = {"check": check, "maximum": maximum}
+    if minimum is not None:
+        metadata["minimum"] = minimum
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def gain_range(f: dataclasses.Field[Any]) -> str:
+    """The documented range of a :func:`gain` field, e.g. ``(0, 1e4]``."""
+    from hil.schema import range_text
+
+    if "minimum" in f.metadata:
+        return range_text(f.metadata["minimum"], f.metadata["maximum"])
+    positive = f.metadata.get("check", POSITIVE) == POSITIVE
+    return range_text(0.0, f.metadata["maximum"], exclusive_minimum=positive)
 
 
 def choice(default: str, *choices: str) -> Any:
@@ -339,7 +362,7 @@ ConfigT = TypeVar("ConfigT")
 def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, object]) -> ConfigT:
     """Build the frozen config dataclass ``cls`` from a mapping, refusing bad input.
 
-    Unknown keys, non-numbers, non-finite numbers and values outside the field's limit are
+    Unknown keys, non-numbers, non-finite numbers and values outside the field's range are
     refused with a :class:`ControllerConfigError` naming the field, the value and the limit.
     Missing keys take the field's default.
     """
@@ -360,7 +383,7 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
         if f.metadata.get("text"):
             if not isinstance(value, str):
                 raise ControllerConfigError(
-                    f"{controller} config '{name}': value {value!r} must be a string"
+                    f"{controller} config '{name}': value {show(value)} must be a string"
                 )
             values[name] = value
             continue
@@ -368,27 +391,40 @@ def build_config(cls: type[ConfigT], controller: str, config: Mapping[str, objec
             allowed = f.metadata["choices"]
             if value not in allowed:
                 raise ControllerConfigError(
-                    f"{controller} config '{name}': value {value!r} is not one of {allowed}"
+                    f"{controller} config '{name}': value {show(value)} is not one of {allowed}"
                 )
             values[name] = value
             continue
         check = f.metadata.get("check", POSITIVE)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} must be a number"
+                f"{controller} config '{name}': value {show(value)} must be a number"
             )
-        if not math.isfinite(value):
+        if as_number(value) is None:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} must be finite"
+                f"{controller} config '{name}': value {show(value)} must be finite"
             )
         if check == POSITIVE and value <= 0:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} is at or below the limit 0 "
+                f"{controller} config '{name}': value {show(value)} is at or below the limit 0 "
                 "(must be > 0)"
             )
         if check == NONNEGATIVE and value < 0:
             raise ControllerConfigError(
-                f"{controller} config '{name}': value {value!r} is below the limit 0 (must be >= 0)"
+                f"{controller} config '{name}': value {show(value)} is below the limit 0 "
+                "(must be >= 0)"
+            )
+        minimum = f.metadata.get("minimum")
+        if minimum is not None and value < minimum:
+            raise ControllerConfigError(
+                f"{controller} config '{name}': value {show(value)} is below the minimum "
+                f"{format_number(minimum)}"
+            )
+        maximum = f.metadata.get("maximum")
+        if maximum is not None and value > maximum:
+            raise ControllerConfigError(
+                f"{controller} config '{name}': value {show(value)} is above the maximum "
+                f"{format_number(maximum)}"
             )
         values[name] = float(value)
     return cls(**values)
