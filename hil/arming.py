@@ -7,7 +7,9 @@ A bus is *safe* (no real drive can receive a frame) when it is
 
 Anything else -- ``socketcan`` on ``can0``, ``pcan``, ``kvaser``, ``ixxat``, ``slcan``,
 ``gs_usb``, ... -- is refused with :class:`~hil.errors.ConfigError` unless
-the operator passed :data:`ARM_OPTION`.
+the operator passed :data:`ARM_OPTION`. A bus that does not exist (an interface name python-can
+does not know, a SocketCAN channel with no network device, or one that is not CAN) is refused
+armed or not, with a message that says so and does not advise :data:`ARM_OPTION`.
 
 How a SocketCAN channel is recognised as virtual (both must hold; fail closed otherwise):
 
@@ -32,6 +34,12 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
+from hil.bus import (
+    socketcan_device_problem,
+    socketcan_kernel_problem,
+    unknown_interface,
+    where,
+)
 from hil.errors import ConfigError
 
 ARM_OPTION = "--arm"
@@ -68,8 +76,8 @@ def ip_link_kind(channel: str) -> str | None:
     return None
 
 
-def _sysfs_verdict(channel: str, sysfs_root: str | Path) -> str | None:
-    """``None`` if sysfs shows a virtual CAN device, else why not."""
+def _hardware_verdict(channel: str, sysfs_root: str | Path) -> str | None:
+    """``None`` if sysfs shows no parent device for an existing CAN device, else why not."""
     net = Path(sysfs_root) / "class" / "net" / channel
     if not net.is_dir():
         return f"there is no network device {net}"
@@ -86,6 +94,15 @@ def _sysfs_verdict(channel: str, sysfs_root: str | Path) -> str | None:
     return None
 
 
+COMMANDS_DRIVES = "frames sent on it would command real drives"
+"""What an unarmed real bus risks, for the commands that send commands (demo, run, replay)."""
+IMPERSONATES_DRIVES = (
+    "the emulator's frames on it would pose as the drives to real devices (or command real "
+    "drives through another controller)"
+)
+"""The same for ``hil emulate``."""
+
+
 def check_arming(
     interface: str,
     channel: str | None,
@@ -93,33 +110,50 @@ def check_arming(
     armed: bool,
     sysfs_root: str | Path = "/sys",
     link_kind: LinkKind = ip_link_kind,
+    kernel_problem: Callable[[], str | None] = socketcan_kernel_problem,
+    risk: str = COMMANDS_DRIVES,
 ) -> None:
     """Raise :class:`ConfigError` unless the bus is virtual or ``armed`` is True.
 
-    ``sysfs_root`` and ``link_kind`` (channel -> link kind or ``None``) are the two sources
-    of facts about a SocketCAN channel; tests pass a fake tree and a fake lookup.
+    A bus that does not exist -- an interface name python-can does not know, a SocketCAN
+    channel without a network device or one that is not CAN -- is refused armed or not, and
+    the message says so without advising :data:`ARM_OPTION`: arming cannot fix a typo.
+    ``sysfs_root``, ``link_kind`` (channel -> link kind or ``None``) and ``kernel_problem``
+    (why the kernel has no SocketCAN, or ``None``) are the sources of facts about a SocketCAN
+    channel; tests pass a fake tree and fake lookups. ``risk``: what the refusal of a real
+    bus says would happen on it.
     """
-    if armed or interface.lower() in VIRTUAL_INTERFACES:
+    if interface in VIRTUAL_INTERFACES:
         return
-    bus = f"interface {interface!r} channel {channel!r}"
+    bus = where(interface, channel)
+    unknown = unknown_interface(interface, channel)
+    if unknown is not None:
+        raise unknown
+    socketcan = interface == "socketcan"
+    if socketcan and not channel:
+        raise ConfigError(f"{bus}: SocketCAN needs a channel, e.g. --channel vcan0")
+    device = channel or ""  # a SocketCAN channel is given from here on (refused above)
+    if socketcan:
+        missing = socketcan_device_problem(device, Path(sysfs_root), kernel_problem)
+        if missing is not None:
+            raise ConfigError(f"{bus}: {missing}")
+    if armed:
+        return
     refuse = (
-        "frames sent on it would command real drives; pass "
-        f"{ARM_OPTION} to run on real hardware (with the rig cleared and its emergency stop "
-        "at hand)"
+        f"{risk}; pass {ARM_OPTION} to run on real hardware (with the rig cleared and its "
+        "emergency stop at hand)"
     )
-    if interface.lower() != "socketcan":
+    if not socketcan:
         raise ConfigError(
-            f"bus: {bus} is not a virtual bus (only python-can 'virtual' and 'socketcan' on a "
-            f"vcan device are): {refuse}"
+            f"{bus} is a real interface, not a virtual bus (only python-can 'virtual' and "
+            f"'socketcan' on a vcan device are): {refuse}"
         )
-    if not channel:
-        raise ConfigError(f"bus: {bus}: SocketCAN needs a channel such as vcan0; {refuse}")
-    why = _sysfs_verdict(channel, sysfs_root)
+    why = _hardware_verdict(device, sysfs_root)
     if why is None:
-        kind = link_kind(channel)
+        kind = link_kind(device)
         if kind is None:
             why = "`ip -d link show` could not confirm it is a vcan device"
         elif kind not in VIRTUAL_LINK_KINDS:
             why = f"`ip -d link show` reports link kind {kind!r}, not vcan"
     if why is not None:
-        raise ConfigError(f"bus: {bus} is not a virtual CAN device ({why}): {refuse}")
+        raise ConfigError(f"{bus} is not a virtual CAN device ({why}): {refuse}")

@@ -26,3 +26,9 @@ class EncodeError(HilError, ValueError):
 
 class KernelSyncError(HilError):
     """The SYNC cannot be handed to the kernel's broadcast manager (not SocketCAN, refused)."""
+
+
+class RunError(HilError):
+    """The command started and failed on the way: a participant heard nothing for its
+    timeout, a frame could not be sent, a child process died. Exit status 1 (the run failed),
+    not 2 (a usage or configuration error)."""

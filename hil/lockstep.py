@@ -40,6 +40,7 @@ import can
 import numpy as np
 from can.interfaces.virtual import VirtualBus
 
+from hil.bus import open_python_can, where
 from hil.controller_node import ControllerNode, CycleHook
 from hil.controllers.base import (
     MODEL_PARAMS_KEY,
@@ -49,7 +50,7 @@ from hil.controllers.base import (
     make_leg_units,
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
-from hil.errors import HilError
+from hil.errors import ConfigError, HilError, RunError
 from hil.protocol.busload import check_budget
 from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
@@ -77,23 +78,6 @@ KERNEL_QUIET_S = 0.0005
 KERNEL_GIVE_UP_S = 2.0
 GAIN_KEYS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
 _channel_ids = itertools.count()
-
-
-CAN_MTU = 16
-CANFD_MTU = 72
-
-
-def check_socketcan_mtu(channel: str, *, fd: bool) -> None:
-    """Refuse an FD profile on a classical-only SocketCAN interface, at start, clearly."""
-    try:
-        mtu = int(Path(f"/sys/class/net/{channel}/mtu").read_text())
-    except (OSError, ValueError):
-        return  # not readable here: python-can reports a missing interface itself
-    if fd and mtu != CANFD_MTU:
-        raise HilError(
-            f"bus: channel {channel!r} has MTU {mtu} (classical CAN only); this profile sends "
-            f"CAN FD frames and needs MTU {CANFD_MTU} (ip link set {channel} mtu {CANFD_MTU})"
-        )
 
 
 class OrderedVirtualBus(VirtualBus):
@@ -133,7 +117,10 @@ class OrderedVirtualBus(VirtualBus):
 
 @dataclass(frozen=True)
 class BusConfig:
-    """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one)."""
+    """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one).
+
+    :meth:`open` is where every command opens every bus: the in-process ones here, any other
+    through :func:`hil.bus.open_python_can` (checked first, each failure one line)."""
 
     interface: str = "virtual"
     channel: str | None = None
@@ -150,11 +137,15 @@ class BusConfig:
         bus stamps each frame with the wall time it was sent, as a kernel stamps received
         frames; otherwise it keeps the simulated time stamps the nodes set (lock-step)."""
         channel = self.channel
+        in_process = self.interface in ("virtual", "socketpair")
+        if channel is None and not in_process:
+            raise ConfigError(
+                f"{where(self.interface, channel)}: needs a channel (--channel, e.g. vcan0 or "
+                "can0 for socketcan)"
+            )
         if channel is None:
             channel = f"stewart-hil-{os.getpid()}-{next(_channel_ids)}"
             object.__setattr__(self, "channel", channel)
-        if self.interface == "socketcan":
-            check_socketcan_mtu(channel, fd=fd)
         kwargs: dict[str, Any] = {"fd": fd, "receive_own_messages": receive_own_messages}
         if self.interface == "virtual":
             kwargs["preserve_timestamps"] = not wall_clock  # simulated: deterministic logs
@@ -169,7 +160,8 @@ class BusConfig:
             from hil.pair_bus import PairBus
 
             return PairBus(channel, can_filters=can_filters, **kwargs)
-        return can.Bus(interface=self.interface, channel=channel, can_filters=can_filters, **kwargs)
+        # every other interface: checked before and translated on failure (hil.bus)
+        return open_python_can(self.interface, channel, can_filters=can_filters, **kwargs)
 
 
 @dataclass
@@ -668,7 +660,7 @@ def run_lockstep(
         controller.start_network()
         settle(controller.network_ready)
         if not controller.network_ready():
-            raise HilError(f"start-up: no answer to NMT start from {controller.missing_nodes()}")
+            raise RunError(f"start-up: no answer to NMT start from {controller.missing_nodes()}")
         if cfg.frame_loss > 0:  # cyclic operation only: the start-up handshake is not lossy
             sync_ids = {protocol.message(name).frame_id for name in (SYNC, SYNC_FD)}
             dropper = FrameDropper(cfg.frame_loss, cfg.frame_loss_seed, setup.period_s, sync_ids)

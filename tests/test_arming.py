@@ -1,4 +1,5 @@
-"""Arming interlock: only a virtual bus runs unarmed; the message names the bus and --arm."""
+"""Arming interlock: only a virtual bus runs unarmed; the message names the bus and --arm. A
+bus that does not exist is refused armed or not, and its message does not advise --arm."""
 
 from __future__ import annotations
 
@@ -36,6 +37,22 @@ def refused(**kwargs: object) -> str:
     text = str(info.value)
     assert "command real drives" in text and ARM_OPTION in text
     return text
+
+
+def does_not_exist(**kwargs: object) -> str:
+    """Refused as a bus that is not there: the same armed or not, and --arm not advised."""
+    texts = []
+    for armed in (False, True):
+        with pytest.raises(ConfigError) as info:
+            check_arming(**{**kwargs, "armed": armed})  # type: ignore[arg-type]
+        texts.append(str(info.value))
+    assert texts[0] == texts[1]
+    assert ARM_OPTION not in texts[0] and "real drives" not in texts[0]
+    return texts[0]
+
+
+def no_kernel_problem() -> None:
+    return None
 
 
 def test_virtual_interface_needs_no_arming(sysfs: Path) -> None:
@@ -84,18 +101,37 @@ def test_vcan_is_refused_when_ip_cannot_confirm_it(sysfs: Path) -> None:
     assert "could not confirm" in text
 
 
-def test_missing_interface_is_refused(sysfs: Path) -> None:
-    text = refused(interface="socketcan", channel="vcan9", armed=False, sysfs_root=sysfs)
-    assert "interface 'socketcan' channel 'vcan9'" in text
-    assert f"no network device {sysfs / 'class' / 'net' / 'vcan9'}" in text
+def test_a_missing_device_is_a_typo_not_a_real_bus(sysfs: Path) -> None:
+    text = does_not_exist(
+        interface="socketcan", channel="vcan9", sysfs_root=sysfs, kernel_problem=no_kernel_problem
+    )
+    assert text.startswith("bus: interface 'socketcan' channel 'vcan9': ")
+    assert "there is no network device 'vcan9' on this machine" in text
+    assert "sudo ip link add dev vcan9 type vcan" in text  # the fix
+    assert "kernel" not in text  # this kernel has SocketCAN (the fake lookup says so)
+
+
+def test_a_missing_device_on_a_kernel_without_socketcan_says_both(sysfs: Path) -> None:
+    text = does_not_exist(
+        interface="socketcan",
+        channel="vcan0x",
+        sysfs_root=sysfs,
+        kernel_problem=lambda: "this kernel has no SocketCAN (errno 97)",
+    )
+    assert "no network device 'vcan0x'" in text and "; and this kernel has no SocketCAN" in text
+
+
+def test_an_unknown_interface_name_is_a_typo_not_a_real_bus(sysfs: Path) -> None:
+    text = does_not_exist(interface="socketcna", channel="vcan0", sysfs_root=sysfs)
+    assert "python-can has no interface 'socketcna'" in text and "'socketcan'" in text
 
 
 def test_non_can_device_and_missing_channel_are_refused(sysfs: Path) -> None:
-    assert "not a CAN device (type 1" in refused(
-        interface="socketcan", channel="eth0", armed=False, sysfs_root=sysfs
+    assert "is not a CAN device (type 1, CAN is 280)" in does_not_exist(
+        interface="socketcan", channel="eth0", sysfs_root=sysfs
     )
-    assert "needs a channel" in refused(
-        interface="socketcan", channel=None, armed=False, sysfs_root=sysfs
+    assert "SocketCAN needs a channel, e.g. --channel vcan0" in does_not_exist(
+        interface="socketcan", channel=None, sysfs_root=sysfs
     )
 
 
@@ -107,11 +143,13 @@ def test_hardware_interfaces_are_refused_unless_armed(
     sysfs: Path, interface: str, channel: str | None
 ) -> None:
     text = refused(interface=interface, channel=channel, armed=False, sysfs_root=sysfs)
-    assert f"interface {interface!r} channel {channel!r} is not a virtual bus" in text
+    assert f"interface {interface!r} channel {channel!r} is a real interface" in text
     check_arming(interface, channel, armed=True, sysfs_root=sysfs)
 
 
 def test_the_real_system() -> None:
     assert ip_link_kind("lo") is None  # a device without a link kind
     assert ip_link_kind("no-such-device-here") is None
-    refused(interface="socketcan", channel="no-such-can9", armed=False)
+    assert "no network device 'no-such-can9'" in does_not_exist(
+        interface="socketcan", channel="no-such-can9"
+    )

@@ -533,16 +533,21 @@ def test_replay_onto_bus_refuses_unknown_names_and_a_missing_channel(
 
 
 def test_replay_onto_a_real_interface_needs_arm(capsys: pytest.CaptureFixture[str]) -> None:
-    """The log's command frames would command real drives: socketcan can0 is refused without
-    --arm (here can0 does not exist, which the arming check refuses as well), before any bus
-    is opened."""
+    """The log's command frames would command real drives: a real interface (pcan) is refused
+    without --arm, before any bus is opened; a SocketCAN channel that does not exist (can0
+    here) is refused as missing, without advising --arm."""
+    args = ["replay", str(COMMITTED_LOG), "--onto-bus", "--interface", "pcan",
+            "--channel", "PCAN_USBBUS1", "--as-fast-as-possible"]  # fmt: skip
+    assert main(args) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "interface 'pcan' channel 'PCAN_USBBUS1' is a real interface" in err
+    assert "pass --arm" in err
     args = ["replay", str(COMMITTED_LOG), "--onto-bus", "--interface", "socketcan",
             "--channel", "can0", "--as-fast-as-possible"]  # fmt: skip
     assert main(args) == EXIT_USAGE
-    err = capsys.readouterr().err
-    assert "interface 'socketcan' channel 'can0' is not a virtual CAN device" in err
-    assert "pass --arm" in err
-    assert "sent " not in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "interface 'socketcan' channel 'can0': there is no network device 'can0'" in err
+    assert "--arm" not in err and "sent " not in out
 
 
 def test_replay_onto_bus_keeps_the_logged_timing_scaled() -> None:
