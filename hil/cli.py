@@ -1,22 +1,40 @@
-"""The ``hil`` command line (also ``python -m hil``).
+"""The ``hil`` command line (also ``python -m hil``; ``plant-emulator`` is ``hil emulate``).
 
 Subcommands register themselves in :data:`_COMMANDS` (name -> (adder, runner)); a new one needs
 an ``_add_<name>(subparsers)`` that declares its options and a ``_run_<name>(args) -> int``.
-Exit status: 0 success, 1 the command ran and found a problem (e.g. a profile over the bus
-budget), 2 a usage or configuration error; ``demo``, ``run`` and ``emulate`` stopped by SIGINT
-exit with 130 and by SIGTERM with 143 (128 + the signal number), after closing their MCAP
-recording cleanly (summary and index written).
+
+Exit status, the same for every subcommand (README "Exit status"):
+
+* 0 -- the command did what was asked and the run ended normally;
+* 1 -- it ran but failed: a safety stop (a monitor trip), a run that never became active, a
+  drive that faulted (``emulate``), differences found (``replay``), a damaged log, a profile
+  over the bus budget (``busload``), a run that failed on the way (:class:`~hil.errors.RunError`:
+  a timeout, a frame the bus refused);
+* 2 -- a usage or configuration error (a bad option or file, a bus that cannot be opened, a real
+  bus without ``--arm``), found before anything runs;
+* 130 / 143 -- SIGINT / SIGTERM (128 + the signal number), after the run's recording was
+  closed cleanly (summary and index written).
+
+Every failure is one line on stderr, ``hil <command>: ...``, naming what was wrong and the
+fix; no traceback reaches the user (an unexpected exception is one line too, exit 1:
+``HIL_TRACEBACK=1`` shows where it came from). Log records of the libraries (the controller's
+lifecycle transitions, python-can) go to stdout with the run's report.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
-from hil.errors import ConfigError, HilError
+import can
+
+from hil.errors import ConfigError, HilError, RunError
 from hil.protocol.busload import bus_load, format_report
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import load_profile, shipped_profile_names
@@ -27,8 +45,40 @@ EXIT_PROBLEM = 1
 EXIT_USAGE = 2
 EXIT_SIGINT = 128 + signal.SIGINT
 EXIT_SIGTERM = 128 + signal.SIGTERM
-SIGNAL_HANDLED = ("demo", "run", "emulate")
-"""Commands that run a loop: SIGINT/SIGTERM unwind them, so their recorder closes the file."""
+EXPORT_SUFFIXES = (".log", ".asc", ".blf", ".csv")
+"""The python-can formats ``replay --export`` writes (can.Logger picks the writer by suffix)."""
+
+
+class UsageError(Exception):
+    """A command line argparse refuses; the text is the one line printed (exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a refused command line is one line on stderr (no usage block): the
+    caller prints :class:`UsageError` and returns 2 instead of argparse exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
 
 
 def _positive_float(text: str) -> float:
@@ -125,18 +175,23 @@ def _key_value(text: str) -> tuple[str, object]:
     return key.strip(), value
 
 
-def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of every command that closes the loop."""
-    parser.add_argument("--controller", default="fafs", help="controller name (default: fafs)")
-    parser.add_argument(
-        "--set",
-        dest="controller_config",
-        type=_key_value,
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="controller setting, repeatable (e.g. --set coupling=normalized --set q0_m=3.1538)",
-    )
+def _add_loop_arguments(
+    parser: argparse.ArgumentParser, *, controller: bool = True, stop: bool = True
+) -> None:
+    """Options of every command that closes the loop; ``controller``: the controller's
+    (--controller, --set), ``stop``: --no-stop-at-end (the emulator has neither)."""
+    if controller:
+        parser.add_argument("--controller", default="fafs", help="controller name (default: fafs)")
+        parser.add_argument(
+            "--set",
+            dest="controller_config",
+            type=_key_value,
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="controller setting, repeatable (e.g. --set coupling=normalized --set "
+            "q0_m=3.1538)",
+        )
     parser.add_argument(
         "--profile",
         default=None,
@@ -173,27 +228,84 @@ def _add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dbc", metavar="PATH", help="DBC file (default: the shipped one; must match the contract)"
     )
-    parser.add_argument(
-        "--no-stop-at-end",
-        dest="stop_at_end",
-        action="store_false",
-        help="end the run without the safe stop (default: decelerate, quick stop, brake)",
-    )
+    if stop:
+        parser.add_argument(
+            "--no-stop-at-end",
+            dest="stop_at_end",
+            action="store_false",
+            help="end the run without the safe stop (default: decelerate, quick stop, brake)",
+        )
     _add_bus_arguments(parser)
 
 
-def _add_arm_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--arm",
-        action="store_true",
-        help="allow commanding drives on a real interface (anything but virtual and vcan)",
-    )
+ARM_HELP = "allow commanding drives on a real interface (anything but virtual and vcan)"
 
 
-def _check_armed(args: argparse.Namespace) -> None:
-    from hil.arming import check_arming
+def _add_arm_argument(parser: argparse.ArgumentParser, help: str = ARM_HELP) -> None:
+    parser.add_argument("--arm", action="store_true", help=help)
 
-    check_arming(args.interface, args.channel, armed=args.arm)
+
+def _profile(args: argparse.Namespace) -> Any:
+    """The run's bus profile (--profile, --rate-hz), validated."""
+    from hil.lockstep import DEFAULT_PROFILE
+
+    profile = load_profile(args.profile or DEFAULT_PROFILE)
+    return profile.replace(rate_hz=args.rate_hz) if args.rate_hz is not None else profile
+
+
+def _check_bus(args: argparse.Namespace, *, fd: bool, risk: str | None = None) -> None:
+    """Before anything runs or is written: the arming check (a real bus needs --arm; a bus
+    that does not exist is refused either way), then a bus other than python-can's virtual
+    one is opened once and closed, so that a bus that cannot be opened is one line now
+    (:mod:`hil.bus`), not a failure after the outputs were created."""
+    from hil.arming import COMMANDS_DRIVES, check_arming
+    from hil.lockstep import BusConfig
+
+    check_arming(args.interface, args.channel, armed=args.arm, risk=risk or COMMANDS_DRIVES)
+    if args.interface != "virtual":
+        BusConfig(args.interface, args.channel).open(fd=fd).shutdown()
+
+
+def _writable_ancestor(target: Path, option: str, text: str) -> None:
+    probe = target
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ConfigError(f"{option} {text!r}: {probe} is a file, so nothing can be made under it")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option} {text!r}: no permission to write in {probe}")
+
+
+def _check_output_dir(text: str, option: str = "--out") -> Path:
+    """An output directory (created by the run if missing): refused now if it is a file, lies
+    under a file, or cannot be written."""
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(
+            f"{option} {text!r}: is a file, not a directory: name a directory (it is created "
+            "if missing)"
+        )
+    _writable_ancestor(out, option, text)
+    return out
+
+
+def _check_output_file(text: str | None, option: str) -> None:
+    """An output file (its directory is created if missing): refused now if it is a
+    directory, lies under a file, or cannot be written."""
+    if text is None:
+        return
+    out = Path(text)
+    if out.is_dir():
+        raise ConfigError(f"{option} {text!r}: is a directory: name a file")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise ConfigError(f"{option} {text!r}: no permission to write it")
+    _writable_ancestor(out.parent, option, text)
+
+
+def _failed(args: argparse.Namespace, outcome: Any, written: str = "") -> int:
+    """The one stderr line of a run that did not end normally; exit status 1."""
+    print(f"{args.prog_name}: {outcome}{written}", file=sys.stderr)
+    return EXIT_PROBLEM
 
 
 def _loop_config(args: argparse.Namespace) -> object:
@@ -207,8 +319,8 @@ def _loop_config(args: argparse.Namespace) -> object:
     )
     tables = load_run_config(args.config) if args.config else {}
     return LoopConfig(
-        controller=args.controller,
-        controller_config=dict(args.controller_config),
+        controller=getattr(args, "controller", "fafs"),  # hil emulate has no controller
+        controller_config=dict(getattr(args, "controller_config", [])),
         profile=args.profile or DEFAULT_PROFILE,
         rate_hz=args.rate_hz,
         duration_s=args.duration_s,
@@ -220,7 +332,7 @@ def _loop_config(args: argparse.Namespace) -> object:
         monitor=tables.get("monitor", {}),
         safe_stop=tables.get("safe_stop", {}),
         faults=tables.get("faults"),
-        stop_at_end=args.stop_at_end,
+        stop_at_end=getattr(args, "stop_at_end", True),
         dbc_path=Path(args.dbc) if args.dbc else None,
     )
 
@@ -253,23 +365,22 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from hil.demo import run_demo
 
-    _check_armed(args)
+    out_dir = _check_output_dir(args.out)
     options = _realtime_options(args)
+    cfg = _loop_config(args)
+    _check_bus(args, fd=_profile(args).fd)
     out = run_demo(
-        _loop_config(args),  # type: ignore[arg-type]
-        Path(args.out),
+        cfg,  # type: ignore[arg-type]
+        out_dir,
         plots=not args.no_plots,
         realtime=options if args.realtime else None,  # type: ignore[arg-type]
         emulator=args.emulator,
     )
-    if args.realtime and out["stats"].get("phase") != "inactive":
-        trips = out["stats"].get("monitor_trips") or ["never became active"]
-        print(f"hil demo: the realtime run stopped on a trip: {trips[0]}", file=sys.stderr)
-        return EXIT_PROBLEM
+    if not out["outcome"].ok:
+        written = f" (written: results.json with the trip, the log, {len(out['figures'])} figures)"
+        return _failed(args, out["outcome"], written)
     return EXIT_OK
 
 
@@ -322,7 +433,10 @@ def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     _add_arm_argument(parser)
 
 
-def _add_realtime_arguments(parser: argparse.ArgumentParser, *, flag_help: str) -> None:
+def _add_realtime_arguments(
+    parser: argparse.ArgumentParser, *, flag_help: str, sync: bool = True
+) -> None:
+    """--realtime and its process levers; ``sync``: --sync, the SYNC master's source."""
     parser.add_argument("--realtime", action="store_true", help=flag_help)
     parser.add_argument(
         "--rt-priority",
@@ -335,6 +449,8 @@ def _add_realtime_arguments(parser: argparse.ArgumentParser, *, flag_help: str) 
         metavar="LIST",
         help="with --realtime: pin the process to these CPUs, e.g. 1 or 0-1",
     )
+    if not sync:
+        return
     parser.add_argument(
         "--sync",
         default="auto",
@@ -347,14 +463,18 @@ def _add_realtime_arguments(parser: argparse.ArgumentParser, *, flag_help: str) 
 def _realtime_options(args: argparse.Namespace) -> object:
     from hil.realtime import RealtimeOptions, parse_cpu_list, uses_kernel_sync
 
+    sync = getattr(args, "sync", "auto")  # hil emulate has no SYNC master
     if not args.realtime and (
-        args.rt_priority is not None or args.cpu is not None or args.sync != "auto"
+        args.rt_priority is not None or args.cpu is not None or sync != "auto"
     ):
-        raise ConfigError("--rt-priority, --cpu and --sync need --realtime")
+        levers = (
+            "--rt-priority, --cpu and --sync"
+            if hasattr(args, "sync")
+            else "--rt-priority and --cpu"
+        )
+        raise ConfigError(f"{levers} need --realtime")
     cpus = parse_cpu_list(args.cpu) if args.cpu is not None else None
-    options = RealtimeOptions(
-        rt_priority=args.rt_priority, cpus=cpus, mlock=True, sync_source=args.sync
-    )
+    options = RealtimeOptions(rt_priority=args.rt_priority, cpus=cpus, mlock=True, sync_source=sync)
     uses_kernel_sync(options, args.interface)  # --sync kernel off SocketCAN: refused now
     return options
 
@@ -374,12 +494,29 @@ def _print_stats(stats: object, path: str | None) -> None:
 
     print(json.dumps(vars(stats), indent=2, default=str))
     if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         write_stats(path, [stats])  # type: ignore[list-item]
 
 
-def _recording_config(args: argparse.Namespace) -> object:
-    from pathlib import Path
+def _check_process_outputs(args: argparse.Namespace) -> None:
+    _check_output_file(args.record, "--record")
+    _check_output_file(args.stats_out, "--stats-out")
 
+
+VIRTUAL_ALONE = (
+    "python-can's 'virtual' bus does not cross processes: give the participants a shared bus, "
+    "e.g. --interface socketcan --channel vcan0"
+)
+
+
+def _alone_on_virtual(args: argparse.Namespace, exc: RunError) -> RunError:
+    """A participant process that waited in vain on python-can's virtual bus: say why."""
+    if args.interface == "virtual":
+        return RunError(f"{exc} ({VIRTUAL_ALONE})")
+    return exc
+
+
+def _recording_config(args: argparse.Namespace) -> object:
     cfg = _loop_config(args)
     if args.record:
         cfg.record_path = Path(args.record)  # type: ignore[attr-defined]
@@ -387,52 +524,89 @@ def _recording_config(args: argparse.Namespace) -> object:
 
 
 def _run_run(args: argparse.Namespace) -> int:
-    from hil.processes import run_controller
+    from hil.lockstep import build_trajectory
+    from hil.outcome import run_outcome
+    from hil.processes import LockstepTimeoutError, run_controller
 
-    _check_armed(args)
+    _check_process_outputs(args)
     options = _realtime_options(args)
-    stats = run_controller(
-        _recording_config(args),  # type: ignore[arg-type]
-        legs=args.legs,
-        sync_master=args.sync_master,
-        timeout_s=args.timeout_s,
-        realtime=args.realtime,
-        options=options,  # type: ignore[arg-type]
-    )
+    cfg = _recording_config(args)
+    profile = _profile(args)
+    _check_bus(args, fd=profile.fd)
+    try:
+        stats = run_controller(
+            cfg,  # type: ignore[arg-type]
+            legs=args.legs,
+            sync_master=args.sync_master,
+            timeout_s=args.timeout_s,
+            realtime=args.realtime,
+            options=options,  # type: ignore[arg-type]
+        )
+    except LockstepTimeoutError as exc:
+        raise _alone_on_virtual(args, exc) from exc
     _print_stats(stats, args.stats_out)
-    return EXIT_OK
+    outcome = run_outcome(
+        stats.extra,
+        period_s=profile.period_s,
+        start_s=build_trajectory(cfg).start_s,  # type: ignore[arg-type]
+    )
+    return EXIT_OK if outcome.ok else _failed(args, outcome)
+
+
+EMULATE_DESCRIPTION = (
+    "Emulate the six drives on the configured bus: answer the NMT start, then every SYNC with "
+    "feedback, advancing the plant one control period per SYNC, until the master's NMT stop. "
+    "Exit status 1 when a drive faulted or the drives were never all enabled. The same as "
+    "`hil emulate` / `plant-emulator`."
+)
 
 
 def _add_emulate(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
         "emulate",
         help="the plant emulator (six drives) as its own process",
-        description=(
-            "Emulate the six drives on the configured bus: answer the NMT start, then every "
-            "SYNC with feedback, advancing the plant one control period per SYNC. Same as "
-            "the plant-emulator command."
-        ),
+        description=EMULATE_DESCRIPTION,
     )
-    _add_loop_arguments(parser)
+    _add_emulate_arguments(parser)
+
+
+def _add_emulate_arguments(parser: argparse.ArgumentParser) -> None:
+    """The emulator's options (``hil emulate`` and ``plant-emulator``): the plant, the run's
+    timing and trajectory (its start pose), the fault plan, the bus; no controller options."""
+    _add_loop_arguments(parser, controller=False, stop=False)
     _add_process_arguments(parser)
     _add_record_argument(parser)
     _add_realtime_arguments(
-        parser, flag_help="the drives keep their own clock: a missing SYNC trips their watchdog"
+        parser,
+        flag_help="the drives keep their own clock: a missing SYNC trips their watchdog",
+        sync=False,
+    )
+    _add_arm_argument(
+        parser, help="allow the emulated drives on a real interface (anything but virtual and vcan)"
     )
 
 
 def _run_emulate(args: argparse.Namespace) -> int:
-    from hil.processes import serve_emulator
+    from hil.arming import IMPERSONATES_DRIVES
+    from hil.outcome import emulator_outcome
+    from hil.processes import LockstepTimeoutError, serve_emulator
 
+    _check_process_outputs(args)
     options = _realtime_options(args)
-    stats = serve_emulator(
-        _recording_config(args),  # type: ignore[arg-type]
-        timeout_s=args.timeout_s,
-        realtime=args.realtime,
-        options=options,  # type: ignore[arg-type]
-    )
+    cfg = _recording_config(args)
+    _check_bus(args, fd=_profile(args).fd, risk=IMPERSONATES_DRIVES)
+    try:
+        stats = serve_emulator(
+            cfg,  # type: ignore[arg-type]
+            timeout_s=args.timeout_s,
+            realtime=args.realtime,
+            options=options,  # type: ignore[arg-type]
+        )
+    except LockstepTimeoutError as exc:
+        raise _alone_on_virtual(args, exc) from exc
     _print_stats(stats, args.stats_out)
-    return EXIT_OK
+    outcome = emulator_outcome(stats.extra)
+    return EXIT_OK if outcome.ok else _failed(args, outcome)
 
 
 def _controller_key_value(text: str) -> tuple[str, str, object]:
@@ -453,9 +627,10 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         description=(
             "Run fafs, as, ccc and pid on the paper's trajectory in lock-step over the bus and "
             "write results.json, table2.md, report.md, stats.json and Figs. 2-9 to --out; "
-            "with --beyond also DIR/beyond/ (payload, noise, frame loss, control rate)."
+            "with --beyond also DIR/beyond/ (payload, noise, frame loss, control rate). A run "
+            "that stops on a trip is reported with its reason and time and the rest completes; "
+            "exit status 1 if a run of the nominal comparison did not end normally."
         ),
-        conflict_handler="resolve",  # --controller and --set below take compare's meaning
     )
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
     parser.add_argument(
@@ -465,10 +640,15 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         "--record", action="store_true", help="write each run's MCAP log to DIR/logs/<run>.mcap"
     )
     parser.add_argument(
-        "--jobs", type=int, default=None, metavar="N", help="worker processes (default: CPUs)"
+        "--jobs",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="worker processes, >= 1 (default: CPUs)",
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    _add_loop_arguments(parser)
+    _add_loop_arguments(parser, controller=False)
+    _add_arm_argument(parser)
     parser.add_argument(
         "--controller",
         dest="compare_controllers",
@@ -488,18 +668,20 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
 
 
 def _run_compare(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from hil.compare import default_jobs, run_compare
 
-    args.controller, args.controller_config = "fafs", []  # per run below
+    out_dir = _check_output_dir(args.out)
     controllers = [n.strip() for n in args.compare_controllers.split(",") if n.strip()]
+    if not controllers:
+        raise ConfigError(f"--controller {args.compare_controllers!r}: names no controller")
     configs: dict[str, dict[str, object]] = {}
     for name, key, value in args.compare_config:
         configs.setdefault(name, {})[key] = value
+    cfg = _loop_config(args)  # the controller and its settings: per run
+    _check_bus(args, fd=_profile(args).fd)
     result = run_compare(
-        _loop_config(args),  # type: ignore[arg-type]
-        Path(args.out),
+        cfg,  # type: ignore[arg-type]
+        out_dir,
         controllers=controllers,
         configs=configs,
         beyond=args.beyond,
@@ -508,8 +690,15 @@ def _run_compare(args: argparse.Namespace) -> int:
         progress=lambda line: print(f"  ran {line}", flush=True),
         record=args.record,
     )
-    print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
+    print((out_dir / "report.md").read_text(encoding="utf-8"))
+    for key, outcome in result.beyond_failed.items():  # results of their condition
+        print(f"beyond: {key}: {outcome}")
     print(f"wrote {len(result.files)} files to {args.out}; wall time {result.wall_s:.1f} s")
+    failed = result.failed
+    if failed:
+        name, outcome = next(iter(failed.items()))
+        more = f" (and {len(failed) - 1} more runs)" if len(failed) > 1 else ""
+        return _failed(args, f"run {name}: {outcome}{more}; the rest of the comparison is written")
     return EXIT_OK
 
 
@@ -550,10 +739,10 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     )
     parser.add_argument(
         "--max-differences",
-        type=int,
+        type=_count,
         default=50,
         metavar="N",
-        help="print at most N differences (all are counted; default 50, 0: all)",
+        help="print at most N >= 0 differences (all are counted; default 50, 0: all)",
     )
     parser.add_argument(
         "--export", metavar="OUT", help="write the raw frames (.log .asc .blf .csv)"
@@ -606,10 +795,6 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
     from hil.lockstep import BusConfig
     from hil.replay import replay_onto_bus, select_frames
 
-    if args.channel is None:
-        raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
-    # the log holds command frames (controlwords, forces): onto a real rig they move drives
-    _check_armed(args)
     chosen = select_frames(
         frames,
         Protocol.load(),
@@ -627,6 +812,20 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
 def _run_replay(args: argparse.Namespace) -> int:
     from hil.replay import check_dbc, export_log, import_log, read_log, replay_against_controller
 
+    if args.export and Path(args.export).suffix.lower() not in EXPORT_SUFFIXES:
+        raise ConfigError(
+            f"--export {args.export!r}: unknown format {Path(args.export).suffix or '(none)'!r}: "
+            f"name a file ending in {', '.join(EXPORT_SUFFIXES)}"
+        )
+    _check_output_file(args.export, "--export")
+    _check_output_file(args.import_to, "--import")
+    if args.onto_bus:
+        if args.channel is None:
+            raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
+        from hil.arming import check_arming
+
+        # the log holds command frames (controlwords, forces): onto a real rig they move drives
+        check_arming(args.interface, args.channel, armed=args.arm)
     if args.import_to:
         if args.against_controller or args.export:
             raise HilError("replay: --import works alone (replay or export the MCAP it writes)")
@@ -683,14 +882,32 @@ _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
 }
 
 
-def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+PROGRAMS = {"emulate": "plant-emulator"}
+"""Subcommands that are also a program of their own (``[project.scripts]``)."""
+
+
+def _parser(program: str | None = None) -> argparse.ArgumentParser:
+    """``hil`` with its subcommands, or (``program``, a key of :data:`PROGRAMS`) that one
+    subcommand as its own program: its name, only its options."""
+    if program is not None:
+        parser = _Parser(prog=PROGRAMS[program], description=EMULATE_DESCRIPTION)
+        _add_emulate_arguments(parser)
+        parser.set_defaults(command=program)
+        return parser
+    parser = _Parser(
         prog="hil", description="Stewart platform hardware-in-the-loop bridge over CAN."
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for adder, _ in _COMMANDS.values():
         adder(subparsers)
-    return parser.parse_args(argv)
+    return parser
+
+
+def _parse_args(argv: Sequence[str] | None, program: str | None = None) -> argparse.Namespace:
+    """The parsed command line (a refused one raises :class:`UsageError`, --help exits 0)."""
+    args = _parser(program).parse_args(argv)
+    args.prog_name = PROGRAMS[program] if program is not None else f"hil {args.command}"
+    return args
 
 
 class Terminated(SystemExit):
@@ -703,6 +920,31 @@ def _on_sigterm(signum: int, frame: object) -> None:
 
 def _on_sigint(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
+
+
+class _StdoutHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Log records, message only, on whatever ``sys.stdout`` is when they are emitted."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.setFormatter(logging.Formatter("%(message)s"))
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stdout
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass  # always the current sys.stdout
+
+
+def _route_logging() -> logging.Handler:
+    """Library log records (the lifecycle's transitions at WARNING, python-can's messages)
+    to stdout with the run's report, so that stderr holds only the line that says why a
+    command failed. Returns the handler, removed again by :func:`main`."""
+    handler = _StdoutHandler()
+    logging.getLogger().addHandler(handler)
+    return handler
 
 
 def _install_signal_handlers() -> dict[int, object]:
@@ -718,23 +960,54 @@ def _install_signal_handlers() -> dict[int, object]:
     return old
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``hil``; returns the exit status."""
-    args = _parse_args(argv)
+def _os_error_text(exc: OSError) -> str:
+    where = f" '{exc.filename}'" if exc.filename is not None else ""
+    return f"{exc.strerror or exc}{where}"
+
+
+def main(argv: Sequence[str] | None = None, *, program: str | None = None) -> int:
+    """Entry point of ``hil`` (``program="emulate"``: ``plant-emulator``); returns the exit
+    status (module doc). Every failure is one line on stderr."""
+    try:
+        args = _parse_args(argv, program)
+    except UsageError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_USAGE
+    name = args.prog_name
     _, run = _COMMANDS[args.command]
-    old = _install_signal_handlers() if args.command in SIGNAL_HANDLED else {}
+    old = _install_signal_handlers()
+    log_handler = _route_logging()
     try:
         return run(args)
+    except RunError as exc:  # it ran and failed on the way (a timeout, a refused frame)
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return EXIT_PROBLEM
     except (HilError, PlantError) as exc:
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"hil {args.command}: interrupted (SIGINT)", file=sys.stderr)
+        print(f"{name}: interrupted (SIGINT)", file=sys.stderr)
         return EXIT_SIGINT
     except Terminated:
-        print(f"hil {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        print(f"{name}: terminated (SIGTERM)", file=sys.stderr)
         return EXIT_SIGTERM
+    except can.CanError as exc:  # the bus failed during the run (opening it is checked first)
+        print(f"{name}: error: bus: {exc}", file=sys.stderr)
+        return EXIT_PROBLEM
+    except OSError as exc:  # a file or device failed during the run (inputs are checked first)
+        print(f"{name}: error: {_os_error_text(exc)}", file=sys.stderr)
+        return EXIT_PROBLEM
+    except Exception as exc:  # a bug: one line all the same; HIL_TRACEBACK=1 shows where
+        if os.environ.get("HIL_TRACEBACK"):
+            raise
+        print(
+            f"{name}: internal error: {type(exc).__name__}: {exc} (a bug: please report it with "
+            "the command line; HIL_TRACEBACK=1 prints the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_PROBLEM
     finally:
+        logging.getLogger().removeHandler(log_handler)
         for sig, handler in old.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]
 

@@ -20,6 +20,14 @@ gets the same table for conditions the paper's simulation could not show:
 
 and ``results.json`` / ``stats.json`` for all of them. Runs are independent lock-step loops,
 so they can run in worker processes (``jobs``) with identical results.
+
+A run that does not end normally (a monitor trip, never active: :mod:`hil.outcome`) is a result
+too: it is reported as a row with the trip's reason, SYNC cycle and trajectory time (in
+``report.md``, the beyond tables and ``results.json``'s ``"trip"``), its figures show it up to
+the stop, and the rest of the comparison completes. Only runs that ended normally enter the
+numeric tables and the paper's ordering. :attr:`CompareResult.failed` names the nominal runs
+that did not end normally (``hil compare`` exits 1 then); a beyond-paper condition that stops
+a run is what that condition measured (:attr:`CompareResult.beyond_failed`, exit status 0).
 """
 
 from __future__ import annotations
@@ -39,9 +47,18 @@ from typing import Any
 import numpy as np
 
 from hil.controllers.base import ControllerConfigError, controller_names
-from hil.lockstep import BusConfig, LoopConfig, prepare, run_lockstep
+from hil.errors import ConfigError
+from hil.lockstep import (
+    BusConfig,
+    LoopConfig,
+    build_trajectory,
+    make_controller,
+    prepare,
+    run_lockstep,
+)
 from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown, within_factor
 from hil.monitor import LOSSY_BUS
+from hil.outcome import Outcome, run_outcome
 from hil.runlog import RunLog
 from plant_emulator.params import PlatformParams, load_params
 
@@ -67,6 +84,8 @@ WELL_BELOW = 0.5
 """"Well below" PID: at most this fraction of PID's value."""
 PAPER_FACTOR = 2.0
 SYNC_ROWS = tuple(f"eps{i}" for i in range(1, 7))
+TABLE2_FROM_S = 1.0
+"""Table 2's maximum errors are over t >= 1 s: a comparison needs runs at least that long."""
 
 
 @dataclass(frozen=True)
@@ -84,10 +103,20 @@ class Run:
 
     name: str  # column name, e.g. "fafs" or "fafs@500Hz"
     controller: str
-    table: dict[str, float]
+    table: dict[str, float]  # Table 2's rows; empty if the run ended before t = 1 s
     log: RunLog
     stats: dict[str, Any]
     wall_s: float
+    outcome: Outcome
+
+    @property
+    def complete(self) -> bool:
+        """Ended normally with Table 2's rows: a column of the numeric tables."""
+        return self.outcome.ok and bool(self.table)
+
+    def entry(self) -> dict[str, Any]:
+        """The run in ``results.json``: the rows it reached, and its ``"trip"`` if any."""
+        return {**self.table, **({} if self.outcome.ok else {"trip": self.outcome.as_dict()})}
 
 
 @dataclass
@@ -96,6 +125,27 @@ class CompareResult:
     beyond: dict[str, dict[str, Run]]  # scenario key -> column -> run
     wall_s: float
     files: list[Path]
+
+    @property
+    def failed(self) -> dict[str, Outcome]:
+        """The nominal runs that did not end normally, by controller."""
+        return {n: r.outcome for n, r in self.runs.items() if not r.outcome.ok}
+
+    @property
+    def beyond_failed(self) -> dict[str, Outcome]:
+        """The beyond-paper runs that did not end normally, by ``scenario/column``."""
+        return {
+            f"{key}/{n}": r.outcome
+            for key, runs in self.beyond.items()
+            for n, r in runs.items()
+            if not r.outcome.ok and not _is_nominal(r, self.runs)
+        }
+
+
+def _is_nominal(run: Run, nominal: Mapping[str, Run]) -> bool:
+    """A rate-study column that is the nominal run itself (the nominal rate)."""
+    same = nominal.get(run.controller)
+    return same is not None and same.log is run.log
 
 
 # --- scenarios ----------------------------------------------------------------------------------
@@ -152,10 +202,17 @@ def beyond_scenarios(params: PlatformParams) -> list[Scenario]:
 
 
 # --- running ------------------------------------------------------------------------------------
-def _run_job(cfg: LoopConfig) -> tuple[RunLog, dict[str, Any], float]:
+Done = tuple[RunLog, dict[str, Any], float, Outcome]
+"""One run's log, statistics, wall time and how it ended."""
+
+
+def _run_job(cfg: LoopConfig) -> Done:
     t0 = time.perf_counter()
     result = run_lockstep(cfg)
-    return result.log, result.stats, time.perf_counter() - t0
+    outcome = run_outcome(
+        result.stats, period_s=result.profile.period_s, start_s=build_trajectory(cfg).start_s
+    )
+    return result.log, result.stats, time.perf_counter() - t0, outcome
 
 
 def _job_config(base: LoopConfig, controller: str, config: Mapping[str, object]) -> LoopConfig:
@@ -174,26 +231,35 @@ def _workers(base: LoopConfig, jobs: int) -> int:
     return max(1, jobs)
 
 
+def _progress_line(key: str, done: Done) -> str:
+    _, _, wall, outcome = done
+    return f"{key}: {wall:.1f} s" + ("" if outcome.ok else f"; {outcome}")
+
+
 def run_all(
     jobs_list: Sequence[tuple[str, LoopConfig]],
     jobs: int,
     progress: Callable[[str], None] | None = None,
-) -> dict[str, tuple[RunLog, dict[str, Any], float]]:
+) -> dict[str, Done]:
     """Run every ``(key, config)``; in ``jobs`` worker processes (spawned) when > 1."""
-    out: dict[str, tuple[RunLog, dict[str, Any], float]] = {}
+    out: dict[str, Done] = {}
     if jobs <= 1 or len(jobs_list) <= 1:
         for key, cfg in jobs_list:
             out[key] = _run_job(cfg)
             if progress is not None:
-                progress(f"{key}: {out[key][2]:.1f} s")
+                progress(_progress_line(key, out[key]))
         return out
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(jobs, len(jobs_list)), mp_context=ctx) as pool:
         futures = {key: pool.submit(_run_job, cfg) for key, cfg in jobs_list}
-        for key, fut in futures.items():
-            out[key] = fut.result()
-            if progress is not None:
-                progress(f"{key}: {out[key][2]:.1f} s")
+        try:
+            for key, fut in futures.items():
+                out[key] = fut.result()
+                if progress is not None:
+                    progress(_progress_line(key, out[key]))
+        except BaseException:  # a signal or a failed run: do not start the runs still queued
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
     return out
 
 
@@ -221,6 +287,14 @@ def run_compare(
     With ``record`` every run also writes its MCAP log to ``DIR/logs/<run>.mcap``.
     """
     t0 = time.perf_counter()
+    if not base.duration_s >= TABLE2_FROM_S:
+        raise ConfigError(
+            f"--duration-s {base.duration_s:g} is below {TABLE2_FROM_S:g} s: the "
+            f"comparison is Table 2, whose errors start at t = {TABLE2_FROM_S:g} s (the paper "
+            "runs 6 s; hil demo runs shorter ones)"
+        )
+    if jobs < 1:
+        raise ConfigError(f"jobs: value {jobs} must be >= 1")
     known = set(controller_names())
     for name in controllers:
         if name not in known:
@@ -228,7 +302,15 @@ def run_compare(
                 f"controller {name!r} is not known (known: {', '.join(sorted(known))})"
             )
     configs = configs or {}
+    strays = sorted(set(configs) - set(controllers))
+    if strays:
+        raise ConfigError(
+            f"--set {strays[0]}.KEY: controller {strays[0]!r} is not in the comparison "
+            f"(--controller {','.join(controllers)})"
+        )
     setup = prepare(base)  # validates the configuration (bus budget included) before any run
+    for name in controllers:  # each controller's settings, before any run
+        make_controller(setup, _job_config(base, name, configs.get(name, {})))
     params = load_params(base.params_path)
     nominal_rate = setup.profile.rate_hz
     jobs_list: list[tuple[str, LoopConfig]] = []
@@ -267,8 +349,10 @@ def run_compare(
     done = run_all(jobs_list, _workers(base, jobs), progress)
 
     def run_of(key: str, column: str, controller: str) -> Run:
-        log, stats, wall = done[key]
-        return Run(column, controller, log.table2(), log, stats, wall)
+        log, stats, wall, outcome = done[key]
+        reached = len(log.t_s) > 0 and log.t_s[-1] >= TABLE2_FROM_S - 1e-12
+        table = log.table2(TABLE2_FROM_S) if reached else {}
+        return Run(column, controller, table, log, stats, wall, outcome)
 
     runs = {n: run_of(f"nominal/{n}", n, n) for n in controllers}
     beyond_runs: dict[str, dict[str, Run]] = {}
@@ -284,9 +368,7 @@ def run_compare(
                     rate_runs[column] = run_of(key, column, name)
                 elif name in runs:
                     nominal = runs[name]
-                    rate_runs[column] = Run(
-                        column, name, nominal.table, nominal.log, nominal.stats, nominal.wall_s
-                    )
+                    rate_runs[column] = dataclasses.replace(nominal, name=column)
             beyond_runs["rate" if name == "fafs" else f"rate_{name}"] = rate_runs
     wall = time.perf_counter() - t0
     files = write_outputs(
@@ -297,13 +379,15 @@ def run_compare(
 
 # --- analysis -----------------------------------------------------------------------------------
 def sag_m(log: RunLog, t_from_s: float = 1.0) -> float:
-    """Mean leg error dq over t >= t_from_s and all legs (positive: the legs lag / sag)."""
-    return float(log.dq[log.t_s >= t_from_s - 1e-12].mean())
+    """Mean leg error dq over t >= t_from_s and all legs (positive: the legs lag / sag); NaN
+    for a run that ended before ``t_from_s``."""
+    late = log.dq[log.t_s >= t_from_s - 1e-12]
+    return float(late.mean()) if late.size else float("nan")
 
 
 def estimate_errors(log: RunLog) -> list[float] | None:
     """Relative error of each final estimate against the plant's truth."""
-    if log.estimates is None or log.estimate_truth is None:
+    if log.estimates is None or log.estimate_truth is None or len(log.estimates) == 0:
         return None
     return [float(v) for v in (log.estimates[-1] - log.estimate_truth) / log.estimate_truth]
 
@@ -331,20 +415,64 @@ def _fmt(x: float) -> str:
     return f"{x:.2g}" if abs(x) < 1e-3 else f"{x:.4f}"
 
 
+def _tables(runs: Mapping[str, Run]) -> dict[str, dict[str, float]]:
+    """Table 2 of the runs that ended normally (the columns of a numeric table)."""
+    return {n: r.table for n, r in runs.items() if r.complete}
+
+
+def _table_or_note(runs: Mapping[str, Run], paper_keys: Mapping[str, str] | None = None) -> str:
+    tables = _tables(runs)
+    if not tables:
+        return "(no run ended normally with t >= 1 s: no table)"
+    return comparison_markdown(tables, paper_keys)
+
+
+def outcome_rows(runs: Mapping[str, Run]) -> str:
+    """A table row per run that did not end normally: its trip's reason, SYNC cycle, time."""
+    lines = [
+        "| run | ended | SYNC cycle | t (s) | reason |",
+        "|---|---|---|---|---|",
+    ]
+    for n, run in runs.items():
+        o = run.outcome
+        if o.ok:
+            continue
+        ended = "never active" if o.never_active else "trip"
+        cycle = "-" if o.cycle is None else str(o.cycle)
+        t_s = "-" if o.t_s is None else f"{o.t_s:.3f}"
+        lines.append(f"| {n} | {ended} | {cycle} | {t_s} | {o.reason} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def report_markdown(
-    runs: Mapping[str, Run], command: str, profile: str, rate_hz: float, wall_s: float
+    runs: Mapping[str, Run],
+    command: str,
+    profile: str,
+    rate_hz: float,
+    wall_s: float,
+    duration_s: float = 6.0,
 ) -> str:
-    tables = {n: r.table for n, r in runs.items()}
+    tables = _tables(runs)
     order = ordering(tables)
+    stopped = outcome_rows(runs)
     lines = [
         "# Controller comparison against the paper's Table 2",
         "",
         f"`{command}`: profile {profile} at {rate_hz:g} Hz, lock-step over the bus, "
-        f"{runs[next(iter(runs))].log.t_s[-1]:.2f} s per run; maximum absolute errors for "
+        f"{duration_s:.2f} s per run; maximum absolute errors for "
         f"t >= 1 s; wall time {wall_s:.1f} s in all.",
         "",
-        comparison_markdown(tables),
+        _table_or_note(runs),
         "",
+    ]
+    if stopped:
+        lines += [
+            "## Runs that did not end normally (not in the table)",
+            "",
+            stopped,
+            "",
+        ]
+    lines += [
         "## The paper's ordering, on our numbers",
         "",
     ]
@@ -366,7 +494,7 @@ def report_markdown(
         lines.append(
             f"- the proposed control at or below A-S: {k}/18 rows (the paper: {paper_k}/18)."
         )
-    if "as" in runs:
+    if "as" in tables:
         errs = estimate_errors(runs["as"].log)
         if errs is not None:
             log = runs["as"].log
@@ -387,6 +515,9 @@ def report_markdown(
             )
     lines += ["", "## What matches the paper and what does not", ""]
     for n, run in runs.items():
+        if not run.complete:
+            lines.append(f"- {TITLES.get(n, n)}: {run.outcome} (no Table 2).")
+            continue
         paper = PAPER_TABLE2.get(n)
         sag = sag_m(run.log)
         if paper is None:
@@ -405,14 +536,14 @@ def report_markdown(
             + f". Mean leg error for t >= 1 s {1000 * sag:.2f} mm."
         )
     lines += ["", 'Why (from these numbers; README "Controller comparison" has the analysis):', ""]
-    if "fafs" in runs:
+    if "fafs" in tables:
         lines.append(
             f"- fafs: with Table 1's K^G = 300 N and D^G(0) = 200 N against a gravity share of "
             f"3250..4080 N per leg, the weight is carried by K_r_hat r: the legs sag "
             f"{1000 * sag_m(runs['fafs'].log):.2f} mm on average, all together (small eps). "
             "That is the size of the paper's errors."
         )
-    if "as" in runs:
+    if "as" in tables:
         as_ratio = float(np.median([runs["as"].table[r] / PAPER_TABLE2["as"][r] for r in ROWS]))
         paper_above_pid = sum(PAPER_TABLE2["as"][r] > PAPER_TABLE2["pid"][r] for r in ROWS)
         where = "far below" if as_ratio < 0.5 else "near" if as_ratio < 2 else "above"
@@ -425,7 +556,7 @@ def report_markdown(
             f"{paper_above_pid}/18 rows, which this law with a converged exact model does not "
             "do; the paper's simulation must have differed (its regressor or adaptation)."
         )
-    if "pid" in runs:
+    if "pid" in tables:
         lines.append(
             "- PID (Kd = 4.5e4, the demo's value): the gravity preload and Kp = 2e6 N/m hold the "
             "platform; the errors are the lag of a PD loop on a ramp (Kd q_dot / Kp, about "
@@ -450,6 +581,11 @@ def _summary_vs_nominal(runs: Mapping[str, Run], nominal: Mapping[str, Run]) -> 
     ]
     for n, run in runs.items():
         base = nominal.get(n) or nominal.get(run.controller)
+        if not run.complete:
+            lines.append(f"| {n} | {run.outcome} | - | - | - | - |")
+            continue
+        if base is not None and not base.complete:
+            base = None
         t = run.table
         pose = max(t[r] for r in ("X", "Y", "Z"))
         dq = max(t[f"dq{i}"] for i in range(1, 7))
@@ -504,7 +640,7 @@ def beyond_markdown(
     nominal: Mapping[str, Run],
     paper_keys: Mapping[str, str] | None = None,
 ) -> str:
-    tables = {n: r.table for n, r in runs.items()}
+    stopped = outcome_rows(runs)
     lines = [
         f"# Beyond the paper: {title}",
         "",
@@ -512,15 +648,23 @@ def beyond_markdown(
         "",
         "Maximum absolute errors for t >= 1 s, against the paper's (nominal) Table 2:",
         "",
-        comparison_markdown(tables, paper_keys),
+        _table_or_note(runs, paper_keys),
         "",
+    ]
+    if stopped:
+        lines += ["Runs that did not end normally (not in the table above):", "", stopped, ""]
+    lines += [
         "Against our nominal runs (worst row of each group; nominal in parentheses):",
         "",
         _summary_vs_nominal(runs, nominal),
         "",
     ]
     for n, run in runs.items():
-        extra = [f"mean leg error {1000 * sag_m(run.log):.2f} mm", _counters(run)]
+        extra = [] if run.outcome.ok else [str(run.outcome)]
+        sag = sag_m(run.log)
+        if not math.isnan(sag):
+            extra.append(f"mean leg error {1000 * sag:.2f} mm")
+        extra.append(_counters(run))
         errs = estimate_errors(run.log)
         if errs is not None and run.log.estimates is not None:
             est = ", ".join(
@@ -557,26 +701,31 @@ def write_outputs(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     files = [
-        _json(out_dir / "results.json", {n: r.table for n, r in runs.items()}),
+        _json(out_dir / "results.json", {n: r.entry() for n, r in runs.items()}),
         _json(out_dir / "stats.json", {n: _stats_entry(r) for n, r in runs.items()}),
     ]
-    md = comparison_markdown({n: r.table for n, r in runs.items()})
+    md = _table_or_note(runs)
+    stopped = outcome_rows(runs)
+    if stopped:
+        md += "\n\nRuns that did not end normally (not in the table):\n\n" + stopped
     (out_dir / "table2.md").write_text(md + "\n", encoding="utf-8")
     files.append(out_dir / "table2.md")
     command = f"hil compare --duration-s {base.duration_s:g}" + (" --beyond" if beyond else "")
     (out_dir / "report.md").write_text(
-        report_markdown(runs, command, profile, rate_hz, wall_s), encoding="utf-8"
+        report_markdown(runs, command, profile, rate_hz, wall_s, base.duration_s),
+        encoding="utf-8",
     )
     files.append(out_dir / "report.md")
-    if plots:
-        files += write_figures({n: r.log for n, r in runs.items()}, out_dir)
+    drawn = {n: r.log for n, r in runs.items() if len(r.log.t_s) > 1}  # up to a trip too
+    if plots and drawn:
+        files += write_figures(drawn, out_dir)
     if beyond:
         bdir = out_dir / "beyond"
         bdir.mkdir(exist_ok=True)
         files.append(
             _json(
                 bdir / "results.json",
-                {k: {n: r.table for n, r in v.items()} for k, v in beyond.items()},
+                {k: {n: r.entry() for n, r in v.items()} for k, v in beyond.items()},
             )
         )
         files.append(
@@ -611,7 +760,8 @@ def write_outputs(
                 text += "\n"
             path.write_text(text)
             files.append(path)
-        if plots and "payload" in beyond and "as" in beyond["payload"]:
+        payload_as = beyond.get("payload", {}).get("as")
+        if plots and payload_as is not None and len(payload_as.log.t_s) > 1:
             files.append(
                 write_estimates_figure(
                     beyond["payload"]["as"].log,

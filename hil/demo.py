@@ -7,8 +7,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.lockstep import LoopConfig, RunResult, prepare, run_lockstep
+from hil.lockstep import LoopConfig, RunResult, build_trajectory, prepare, run_lockstep
 from hil.metrics import PAPER_TABLE2, comparison_markdown, within_factor
+from hil.outcome import run_outcome
 from hil.plots import write_figures, write_latency_histogram
 from hil.realtime import RealtimeOptions, realtime_summary
 from hil.realtime_run import RealtimeResult, run_realtime
@@ -28,34 +29,52 @@ def run_demo(
     realtime: RealtimeOptions | None = None,
     emulator: str = "thread",
 ) -> dict[str, Any]:
-    """Run, then write results.json, the MCAP log, the figures and a summary; returns figures.
+    """Run, then write results.json, the MCAP log, the figures and a summary; returns them,
+    with the run's :class:`~hil.outcome.Outcome` (``"outcome"``).
+
+    A run that does not end normally (a trip, never active) writes what it can: results.json
+    holds the rows it reached (none before t = 1 s) and ``"trip"`` (reason, SYNC cycle,
+    trajectory time), stats.json the same as ``"outcome"``, the log and the figures up to the
+    stop; the caller decides the exit status from ``"outcome"``.
 
     ``realtime``: run in wall-clock time (:func:`hil.realtime_run.run_realtime`, the emulator
     in a ``"thread"`` or a child ``"process"``) instead of lock-step; stats.json then holds the
     realtime statistics and ``latency.png`` the cycle latency histograms."""
+    profile = prepare(cfg).profile  # every input validated before any output is created
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.record_path is None:
         cfg.record_path = out_dir / "run.mcap"
     t0 = time.perf_counter()
     if realtime is None:
         result: RunResult | RealtimeResult = run_lockstep(cfg)
-        profile = result.profile
     else:
         result = run_realtime(cfg, realtime, emulator=emulator)
-        profile = prepare(cfg).profile
     wall_run = time.perf_counter() - t0
     name = cfg.controller
+    outcome = run_outcome(
+        result.stats, period_s=profile.period_s, start_s=build_trajectory(cfg).start_s
+    )
     short = len(result.log.t_s) == 0 or result.log.t_s[-1] < 1.0 - 1e-12  # Table 2: t >= 1 s
     table = {} if short else result.log.table2()
-    write_results(out_dir / "results.json", {name: table})
-    paper = None if short else PAPER_TABLE2.get(name)
+    entry: dict[str, Any] = dict(table)
+    if not outcome.ok:
+        entry["trip"] = outcome.as_dict()
+    write_results(out_dir / "results.json", {name: entry})
+    paper = None if short or not outcome.ok else PAPER_TABLE2.get(name)
     md = (
         "(run shorter than 1 s: no Table 2, which starts at t = 1 s)"
         if short
         else comparison_markdown({name: table})
     )
+    if not outcome.ok:
+        md += f"\n\nThe run did not end normally: {outcome}." + (
+            "" if short else " The rows cover t >= 1 s up to the stop."
+        )
     (out_dir / "table2.md").write_text(md + "\n", encoding="utf-8")
-    figures = write_figures({name: result.log}, out_dir) if plots and not short else []
+    # the figures show whatever ran, up to a trip (Table 2 needs t >= 1 s, they do not)
+    figures = (
+        write_figures({name: result.log}, out_dir) if plots and len(result.log.t_s) > 1 else []
+    )
     if plots and isinstance(result, RealtimeResult):
         figures.append(write_latency_histogram(result.histograms(), out_dir / "latency.png"))
     stats = dict(result.stats)
@@ -63,6 +82,7 @@ def run_demo(
     stats["wall_total_s"] = round(time.perf_counter() - t0, 3)
     stats["profile"] = profile.name
     stats["rate_hz"] = profile.rate_hz
+    stats["outcome"] = "normal end" if outcome.ok else outcome.as_dict()
     (out_dir / "stats.json").write_text(json.dumps(stats, indent=2, default=str) + "\n")
     if isinstance(result, RealtimeResult):
         rec = stats.get("recording") or {}
@@ -93,4 +113,10 @@ def run_demo(
         f"wrote {out_dir}/results.json, table2.md, stats.json, {cfg.record_path.name}, "
         f"{len(figures)} figures; run {wall_run:.1f} s, total {stats['wall_total_s']:.1f} s"
     )
-    return {"table": table, "stats": stats, "figures": figures, "result": result}
+    return {
+        "table": table,
+        "stats": stats,
+        "figures": figures,
+        "result": result,
+        "outcome": outcome,
+    }

@@ -28,7 +28,7 @@ from typing import Any
 import can
 
 from hil.controller_node import ControllerNode, CycleHook
-from hil.errors import HilError
+from hil.errors import RunError
 from hil.lockstep import (
     LoopConfig,
     RunSetup,
@@ -39,6 +39,7 @@ from hil.lockstep import (
     prepare,
     run_metadata,
 )
+from hil.protocol.cia402 import State
 from hil.realtime import (
     GcControl,
     RealtimeOptions,
@@ -60,7 +61,7 @@ def _say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-class LockstepTimeoutError(HilError, TimeoutError):
+class LockstepTimeoutError(RunError, TimeoutError):
     """A lock-step participant heard nothing for its timeout."""
 
 
@@ -168,15 +169,18 @@ def serve_emulator(
     writer_process = realtime and opts.defer_recording
     recorder = open_recorder(cfg, setup, f"emulate ({mode})", in_process=not writer_process)
     tap = _tap_for(recorder, setup, cfg.bus.interface)
+    enabled_at: list[int] = []  # the first SYNC at which every drive was operation enabled
     try:
         user_truth = on_truth
-        if recorder is not None:
-            rec = recorder
+        rec = recorder
 
-            def on_truth(cycle: int, t_s: float, pose: Any, force: Any) -> None:
+        def on_truth(cycle: int, t_s: float, pose: Any, force: Any) -> None:
+            if not enabled_at and all(s is State.OPERATION_ENABLED for s in node.drive_states()):
+                enabled_at.append(cycle)
+            if rec is not None:
                 record_truth(rec, t_s, pose)
-                if user_truth is not None:
-                    user_truth(cycle, t_s, pose, force)
+            if user_truth is not None:
+                user_truth(cycle, t_s, pose, force)
 
         plan = make_fault_plan(setup, cfg)
         node = make_emulator(setup, driven, on_truth=on_truth, faults=plan)
@@ -211,6 +215,7 @@ def serve_emulator(
         "final_pose": driven.plant.pose.tolist(),
         "drive_states": [s.name for s in node.drive_states()],
         "emcy_sent": [list(e) for e in node.emcy_sent],
+        "enabled_cycle": enabled_at[0] if enabled_at else None,
         "transmit": bus.stats(),
     }
     return stats

@@ -424,7 +424,7 @@ def kernel_sync_master(
     times the kernel's receive time stamps: the interval jitter is the kernel's; the lateness
     is how long after its SYNC the master began the cycle; a cycle begun a period or more late
     is an overrun (counted; the drives had the SYNC on time and wait for the command)."""
-    from hil.errors import HilError
+    from hil.errors import RunError
     from hil.kernel_sync import start_kernel_sync
     from hil.protocol.sync import CycleUnwrapper
 
@@ -452,7 +452,7 @@ def kernel_sync_master(
             now = monotonic()
             if msg is None:
                 if now - heard > timeout_s:
-                    raise HilError(
+                    raise RunError(
                         f"kernel SYNC: no SYNC received back for {timeout_s:g} s on "
                         f"{kernel.where} (is the interface up?)"
                     )

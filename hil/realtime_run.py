@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.errors import ConfigError, HilError
+from hil.errors import ConfigError, RunError
 from hil.lockstep import BusConfig, LoopConfig, RunLogger, prepare
 from hil.processes import ProcessStats, run_controller, serve_emulator
 from hil.realtime import RealtimeOptions, prepare_process, warm_up
@@ -237,7 +237,7 @@ def _run_with_child(
 
     def collect() -> tuple[str, Any, list[Any]]:
         if not result_in.poll(timeout_s + EMULATOR_JOIN_S):
-            raise HilError("realtime demo: the emulator process sent no result")
+            raise RunError("realtime demo: the emulator process sent no result")
         return result_in.recv()  # type: ignore[no-any-return]
 
     got: list[tuple[str, Any, list[Any]]] = []
@@ -267,7 +267,7 @@ def _run_with_child(
             child.kill()
     status, emu, truth = got[0]
     if status != "ok":
-        raise HilError(f"realtime demo: the emulator process failed: {emu}")
+        raise RunError(f"realtime demo: the emulator process failed: {emu}")
     for cycle, t_s, _stamp, pose in truth:
         logger.on_truth(cycle, t_s, np.asarray(pose), np.zeros(6))
     return _result(cfg, setup, logger, controller, emu, applied, warm_s,

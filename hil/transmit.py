@@ -26,14 +26,14 @@ from typing import Any, Literal
 
 import can
 
-from hil.errors import HilError
+from hil.errors import RunError
 
 Policy = Literal["retry", "drop"]
 Tap = Callable[[can.Message, str], None]
 """Called with every frame received (``"rx"``) and every frame sent (``"tx"``)."""
 
 
-class TransmitError(HilError):
+class TransmitError(RunError):
     """The bus refused a frame and the policy gives up (the message says why)."""
 
 

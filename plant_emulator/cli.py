@@ -1,4 +1,5 @@
-"""``plant-emulator``: the same as ``hil emulate`` (the six emulated drives as a process)."""
+"""``plant-emulator``: ``hil emulate`` as its own program (the six emulated drives as a
+process), with its own name and only the emulator's options."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from collections.abc import Sequence
 def main(argv: Sequence[str] | None = None) -> int:
     from hil.cli import main as hil_main
 
-    return hil_main(["emulate", *(sys.argv[1:] if argv is None else argv)])
+    return hil_main(argv, program="emulate")
 
 
 if __name__ == "__main__":

@@ -260,5 +260,9 @@ def test_cli_busload_overrides_and_errors(capsys: pytest.CaptureFixture[str]) ->
     assert main(["busload", "--profile", "classical-1M", "--data-bitrate", "5e6"]) == 2
     assert "only allowed with bus.fd = true" in capsys.readouterr().err
     assert main(["busload", "--profile", "nope"]) == 2
-    with pytest.raises(SystemExit):
-        main(["busload", "--rate-hz", "-1"])
+    capsys.readouterr()
+    assert main(["busload", "--rate-hz", "-1"]) == 2  # argparse's refusal: one line, no exit
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "hil busload: error: argument --rate-hz: '-1' must be a finite number > 0 "
+        "(`hil busload --help` lists the options)"
+    ]

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import random
+import re
 import subprocess
 import sys
 import uuid
@@ -334,9 +335,14 @@ def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_pat
         assert done.stderr.strip() == "" or "refused" in done.stderr
     else:  # a loaded machine: the trip and its reason, on one line
         line = done.stderr.strip().splitlines()[-1]
-        assert line.startswith("hil demo: the realtime run stopped on a trip: ")
-        assert line.split(": ")[2].split(":")[0] in MONITOR_CHECKS | {"never became active"}
+        trip = re.match(
+            r"hil demo: (stopped on a trip at SYNC cycle \d+ \(t = [\d.]+ s\)|"
+            r"never became active: stopped at SYNC cycle \d+): (\w+): ",
+            line,
+        )
+        assert trip is not None and trip.group(2) in MONITOR_CHECKS, line
         assert stats["phase"] == "fault"
+        assert json.loads((out / "results.json").read_text())["fafs"]["trip"]["reason"]
 
 
 @pytest.mark.parametrize(
