@@ -34,9 +34,9 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
+import hil.bus
 from hil.bus import (
     socketcan_device_problem,
-    socketcan_kernel_problem,
     unknown_interface,
     where,
 )
@@ -108,9 +108,9 @@ def check_arming(
     channel: str | None,
     *,
     armed: bool,
-    sysfs_root: str | Path = "/sys",
+    sysfs_root: str | Path | None = None,
     link_kind: LinkKind = ip_link_kind,
-    kernel_problem: Callable[[], str | None] = socketcan_kernel_problem,
+    kernel_problem: Callable[[], str | None] | None = None,
     risk: str = COMMANDS_DRIVES,
 ) -> None:
     """Raise :class:`ConfigError` unless the bus is virtual or ``armed`` is True.
@@ -118,13 +118,15 @@ def check_arming(
     A bus that does not exist -- an interface name python-can does not know, a SocketCAN
     channel without a network device or one that is not CAN -- is refused armed or not, and
     the message says so without advising :data:`ARM_OPTION`: arming cannot fix a typo.
-    ``sysfs_root``, ``link_kind`` (channel -> link kind or ``None``) and ``kernel_problem``
-    (why the kernel has no SocketCAN, or ``None``) are the sources of facts about a SocketCAN
-    channel; tests pass a fake tree and fake lookups. ``risk``: what the refusal of a real
-    bus says would happen on it.
+    The sources of facts about a SocketCAN channel are parameters, so that tests pass a fake
+    tree and fake lookups: ``sysfs_root`` (default :data:`hil.bus.SYSFS_ROOT`), ``link_kind``
+    (channel -> link kind or ``None``) and ``kernel_problem`` (why the kernel has no
+    SocketCAN, or ``None``; default :func:`hil.bus.socketcan_kernel_problem`). ``risk``: what
+    the refusal of a real bus says would happen on it.
     """
     if interface in VIRTUAL_INTERFACES:
         return
+    root = Path(hil.bus.SYSFS_ROOT if sysfs_root is None else sysfs_root)
     bus = where(interface, channel)
     unknown = unknown_interface(interface, channel)
     if unknown is not None:
@@ -134,7 +136,7 @@ def check_arming(
         raise ConfigError(f"{bus}: SocketCAN needs a channel, e.g. --channel vcan0")
     device = channel or ""  # a SocketCAN channel is given from here on (refused above)
     if socketcan:
-        missing = socketcan_device_problem(device, Path(sysfs_root), kernel_problem)
+        missing = socketcan_device_problem(device, root, kernel_problem)
         if missing is not None:
             raise ConfigError(f"{bus}: {missing}")
     if armed:
@@ -148,7 +150,7 @@ def check_arming(
             f"{bus} is a real interface, not a virtual bus (only python-can 'virtual' and "
             f"'socketcan' on a vcan device are): {refuse}"
         )
-    why = _hardware_verdict(device, sysfs_root)
+    why = _hardware_verdict(device, root)
     if why is None:
         kind = link_kind(device)
         if kind is None:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import errno
 import os
 import socket
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -86,11 +87,12 @@ def _read_int(path: Path, base: int = 10) -> int | None:
 def socketcan_device_problem(
     channel: str,
     sysfs_root: Path | None = None,
-    kernel_problem: Any = socketcan_kernel_problem,
+    kernel_problem: Callable[[], str | None] | None = None,
 ) -> str | None:
     """Why ``channel`` is no CAN network device on this machine (it does not exist, or it is
     not CAN), with the fix; ``None`` if it is one, or if sysfs cannot be read here.
-    ``kernel_problem()``: why the kernel has no SocketCAN, added to a missing device."""
+    ``kernel_problem()`` (default :func:`socketcan_kernel_problem`): why the kernel has no
+    SocketCAN, added to a missing device."""
     net = _net(channel, sysfs_root)
     if not net.parent.is_dir():
         return None  # no sysfs here: python-can's own error says more
@@ -100,7 +102,7 @@ def socketcan_device_problem(
             f"them; a virtual one: sudo ip link add dev {channel} type vcan && sudo ip link "
             f"set {channel} mtu {CANFD_MTU} up)"
         )
-        kernel = kernel_problem()
+        kernel = (kernel_problem or socketcan_kernel_problem)()
         return text if kernel is None else f"{text}; and {kernel}"
     kind = _read_int(net / "type")
     if kind is not None and kind != ARPHRD_CAN:

@@ -820,12 +820,12 @@ def _run_replay(args: argparse.Namespace) -> int:
     _check_output_file(args.export, "--export")
     _check_output_file(args.import_to, "--import")
     if args.onto_bus:
-        if args.channel is None:
-            raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
         from hil.arming import check_arming
 
         # the log holds command frames (controlwords, forces): onto a real rig they move drives
         check_arming(args.interface, args.channel, armed=args.arm)
+        if args.channel is None:
+            raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
     if args.import_to:
         if args.against_controller or args.export:
             raise HilError("replay: --import works alone (replay or export the MCAP it writes)")
@@ -905,8 +905,13 @@ def _parser(program: str | None = None) -> argparse.ArgumentParser:
 
 def _parse_args(argv: Sequence[str] | None, program: str | None = None) -> argparse.Namespace:
     """The parsed command line (a refused one raises :class:`UsageError`, --help exits 0)."""
-    args = _parser(program).parse_args(argv)
+    args, extra = _parser(program).parse_known_args(argv)
     args.prog_name = PROGRAMS[program] if program is not None else f"hil {args.command}"
+    if extra:  # named by the subcommand, not by `hil`
+        raise UsageError(
+            f"{args.prog_name}: error: unrecognized arguments: {' '.join(extra)} "
+            f"(`{args.prog_name} --help` lists the options)"
+        )
     return args
 
 

@@ -231,6 +231,17 @@ def _workers(base: LoopConfig, jobs: int) -> int:
     return max(1, jobs)
 
 
+def _worker_logging() -> None:
+    """A worker's log records (a trip's lifecycle transition) on stdout, as the parent's
+    (hil.cli): stderr is for the line that says why the command failed."""
+    import logging
+    import sys
+
+    handler = logging.StreamHandler(sys.stdout)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logging.getLogger().addHandler(handler)
+
+
 def _progress_line(key: str, done: Done) -> str:
     _, _, wall, outcome = done
     return f"{key}: {wall:.1f} s" + ("" if outcome.ok else f"; {outcome}")
@@ -250,7 +261,8 @@ def run_all(
                 progress(_progress_line(key, out[key]))
         return out
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(jobs, len(jobs_list)), mp_context=ctx) as pool:
+    workers = min(jobs, len(jobs_list))
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_logging) as pool:
         futures = {key: pool.submit(_run_job, cfg) for key, cfg in jobs_list}
         try:
             for key, fut in futures.items():

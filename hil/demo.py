@@ -7,10 +7,20 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.lockstep import LoopConfig, RunResult, build_trajectory, prepare, run_lockstep
+from hil.lockstep import (
+    LoopConfig,
+    RunResult,
+    build_trajectory,
+    make_controller,
+    make_driven_plant,
+    make_fault_plan,
+    prepare,
+    run_lockstep,
+)
 from hil.metrics import PAPER_TABLE2, comparison_markdown, within_factor
 from hil.outcome import run_outcome
 from hil.plots import write_figures, write_latency_histogram
+from hil.protocol.profiles import Profile
 from hil.realtime import RealtimeOptions, realtime_summary
 from hil.realtime_run import RealtimeResult, run_realtime
 
@@ -19,6 +29,17 @@ TARGET_FACTOR = 2.0
 
 def write_results(path: Path, tables: dict[str, dict[str, float]]) -> None:
     path.write_text(json.dumps(tables, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+
+
+def _validate(cfg: LoopConfig) -> Profile:
+    """Build what the run builds, without a bus: the configuration (prepare), the controller
+    and its settings, the plant, the fault plan; each refuses a bad value by name. Returns
+    the run's profile."""
+    setup = prepare(cfg)
+    make_controller(setup, cfg)
+    make_fault_plan(setup, cfg)
+    make_driven_plant(setup, cfg)
+    return setup.profile
 
 
 def run_demo(
@@ -40,7 +61,7 @@ def run_demo(
     ``realtime``: run in wall-clock time (:func:`hil.realtime_run.run_realtime`, the emulator
     in a ``"thread"`` or a child ``"process"``) instead of lock-step; stats.json then holds the
     realtime statistics and ``latency.png`` the cycle latency histograms."""
-    profile = prepare(cfg).profile  # every input validated before any output is created
+    profile = _validate(cfg)  # every input, before any output is created
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.record_path is None:
         cfg.record_path = out_dir / "run.mcap"

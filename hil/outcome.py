@@ -6,8 +6,10 @@ demo) reads its run's end from the same statistics -- the controller's final ``p
 :func:`run_outcome`, and exits 1 when it is not a normal end. A normal end is the phase
 ``inactive`` after the controller went active (the end-of-run stop complete, or the run ended
 without it: ``--no-stop-at-end``). Anything else is a failure whose reason is the first trip
-(the first transition into ``stopping`` or ``fault`` that is not the end of the run), its SYNC
-cycle and its time on the trajectory (the time axis of Table 2 and the figures).
+(the first transition into ``stopping`` or ``fault`` that is not the end of the run; a trip
+during the end-of-run stop is the stop's ``stopping -> fault``, "... after: end of run; then
+<trip>"), its SYNC cycle and its time on the trajectory (the time axis of Table 2 and the
+figures); without such a transition (a controller that was killed), the phase it ended in.
 
 ``hil emulate`` sees the drives, not the controller: :func:`emulator_outcome` calls a run
 failed when a drive faulted (it sent an EMCY with an error code) or the drives were never all
@@ -92,8 +94,6 @@ def run_outcome(stats: Mapping[str, Any], *, period_s: float, start_s: float = 0
         ),
         None,
     )
-    if trip is None and history:  # a trip during the end-of-run stop: "... then <trip>"
-        trip = history[-1]
     if trip is None:
         reason = f"the run ended in phase {phase}"
         cycle = None

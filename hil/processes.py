@@ -17,6 +17,7 @@ error instead of hanging.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -185,11 +186,15 @@ def serve_emulator(
         plan = make_fault_plan(setup, cfg)
         node = make_emulator(setup, driven, on_truth=on_truth, faults=plan)
         node.defer_advance = realtime and opts.integrate_in_slack  # see hil.realtime
-        with cfg.bus.open(
-            fd=setup.profile.fd, can_filters=node.can_filters(), wall_clock=realtime
-        ) as raw:
+        with contextlib.ExitStack() as buses:  # the fault plan's wrapper is shut down too
+            raw = buses.enter_context(
+                cfg.bus.open(
+                    fd=setup.profile.fd, can_filters=node.can_filters(), wall_clock=realtime
+                )
+            )
+            inner = raw if plan is None else buses.enter_context(plan.wrap(raw))
             deferred = tap if isinstance(tap, ProcessFrameRecorder) else None
-            bus = GuardedBus(raw if plan is None else plan.wrap(raw), "retry", tap=tap)
+            bus = GuardedBus(inner, "retry", tap=tap)
             node.bus = bus  # type: ignore[assignment]
             if realtime:
                 assert gcc is not None

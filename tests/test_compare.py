@@ -10,7 +10,17 @@ import numpy as np
 import pytest
 
 from hil.cli import main
-from hil.compare import CONTROLLERS, noise_overrides, ordering, payload_overrides
+from hil.compare import (
+    CONTROLLERS,
+    CompareResult,
+    Run,
+    beyond_markdown,
+    noise_overrides,
+    ordering,
+    payload_overrides,
+    run_compare,
+)
+from hil.errors import ConfigError
 from hil.lockstep import (
     LoopConfig,
     RunResult,
@@ -21,6 +31,8 @@ from hil.lockstep import (
 )
 from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown
 from hil.monitor import LOSSY_BUS
+from hil.outcome import Outcome
+from hil.runlog import RunLog
 from plant_emulator.errors import ParameterError
 from plant_emulator.params import PlatformParams
 
@@ -169,3 +181,77 @@ def test_compare_records_every_run_with_every_frame(compare_dir: Path) -> None:
         run = stats[name]  # the run's own counters
         assert counts["/can/virtual/frames"] == run["frames_recorded"] == run["frames_on_bus"]
         assert run["frames_on_bus"] > 13 * 1200
+
+
+# --- a run that does not end normally is a result ---------------------------------------------
+FALLING_PID = ["--set", "pid.Kp=1", "--set", "pid.Ki=0.001", "--set", "pid.Kd=1"]
+"""A PID that cannot hold the platform: tracking (50 mm) stops it at t = 0.154 s."""
+
+
+def test_a_nominal_run_that_trips_is_a_row_and_the_rest_completes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "c"
+    argv = ["compare", "--out", str(out), "--controller", "fafs,pid", "--duration-s", "1.2",
+            "--jobs", "2", "--no-plots", *FALLING_PID]  # fmt: skip
+    assert main(argv) == 1
+    stdout, err = capsys.readouterr()
+    assert err.splitlines() == [
+        "hil compare: run pid: stopped on a trip at SYNC cycle 157 (t = 0.154 s): tracking: "
+        "leg 1: tracking error -50.125 mm beyond 50 mm; the rest of the comparison is written"
+    ]  # one line: the workers' lifecycle records go to stdout
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["fafs"]) == list(ROWS)
+    assert results["pid"] == {
+        "trip": {
+            "reason": "tracking: leg 1: tracking error -50.125 mm beyond 50 mm",
+            "cycle": 157,
+            "t_s": 0.154,
+            "never_active": False,
+            "phase": "fault",
+        }
+    }
+    row = "| pid | trip | 157 | 0.154 | tracking: leg 1: tracking error -50.125 mm beyond 50 mm |"
+    report = (out / "report.md").read_text()
+    assert row in report and "ours fafs" in report and "ours pid" not in report
+    assert row in (out / "table2.md").read_text()
+    assert "- PID: stopped on a trip at SYNC cycle 157" in report
+    assert "stopped -> fault" not in err and "wrote 4 files" in stdout
+
+
+def _run(name: str, n: int, outcome: Outcome, controller: str | None = None) -> Run:
+    t = np.arange(n) * 0.01
+    z = np.zeros((n, 6))
+    lag = np.arange(1, 7) * 1e-3  # a leg error per leg: non-zero eps
+    log = RunLog(t, z + 0.001, z, z + 3.0, z + 3.0 + lag, z, np.ones((n, 6)))
+    reached = n > 0 and t[-1] >= 1.0
+    table = log.table2() if reached else {}
+    return Run(name, controller or name.split("@")[0], table, log, {}, 0.1, outcome)
+
+
+def test_beyond_tables_report_a_tripped_run_as_a_row() -> None:
+    ok = Outcome("inactive", 3)
+    tripped = Outcome("fault", 3, "force: leg 2: force at the limit for 20 cycles", 153, 0.6)
+    never = Outcome("fault", None, "enable: not operation enabled", 200)
+    runs = {
+        "as@1000Hz": _run("as@1000Hz", 150, ok),
+        "as@250Hz": _run("as@250Hz", 60, tripped),
+        "as@500Hz": _run("as@500Hz", 0, never),
+    }
+    text = beyond_markdown("rate", "A-S at three rates", runs, {"as": runs["as@1000Hz"]})
+    assert "ours as@1000Hz" in text and "ours as@250Hz" not in text  # only runs that ended
+    assert (
+        "| as@250Hz | trip | 153 | 0.600 | force: leg 2: force at the limit for 20 cycles |" in text
+    )
+    assert "| as@500Hz | never active | 200 | - | enable: not operation enabled |" in text
+    assert "| as@250Hz | stopped on a trip at SYNC cycle 153 (t = 0.600 s): force: " in text
+    assert "- as@250Hz: stopped on a trip at SYNC cycle 153" in text
+    result = CompareResult({"as": runs["as@1000Hz"]}, {"rate_as": runs}, 1.0, [])
+    assert result.failed == {}
+    assert list(result.beyond_failed) == ["rate_as/as@250Hz", "rate_as/as@500Hz"]
+
+
+def test_a_comparison_shorter_than_table2_is_refused_before_it_runs(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"--duration-s 0.05 is below 1 s"):
+        run_compare(LoopConfig(duration_s=0.05), tmp_path / "c", controllers=["pid"])
+    assert not (tmp_path / "c").exists()
