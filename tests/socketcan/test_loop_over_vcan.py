@@ -453,7 +453,7 @@ def _sigkill_run(vcan_channel: str, tmp_path: Any, attempt: int) -> dict[str, An
             except subprocess.TimeoutExpired:
                 emulator.send_signal(signal.SIGTERM)
                 out_e, _ = emulator.communicate(timeout=60)
-            assert controller.returncode == 0, out_c
+            assert controller.returncode == 1, out_c  # stopped on a trip: exit status 1
             (stats,) = json.loads(stats_out.read_text(encoding="utf-8"))  # one process
             return {"what": "stopped", "stats": stats, "out": out_c + out_e}
         controller.send_signal(signal.SIGKILL)
