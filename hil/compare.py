@@ -25,7 +25,8 @@ A run that does not end normally (a monitor trip, never active: :mod:`hil.outcom
 too: it is reported as a row with the trip's reason, SYNC cycle and trajectory time (in
 ``report.md``, the beyond tables and ``results.json``'s ``"trip"``), its figures show it up to
 the stop, and the rest of the comparison completes. Only runs that ended normally enter the
-numeric tables and the paper's ordering. :attr:`CompareResult.failed` names the nominal runs
+numeric tables and the paper's ordering (and a run whose trip came after the trajectory's end,
+in the end-of-run stop). :attr:`CompareResult.failed` names the nominal runs
 that did not end normally (``hil compare`` exits 1 then); a beyond-paper condition that stops
 a run is what that condition measured (:attr:`CompareResult.beyond_failed`, exit status 0).
 """
@@ -111,8 +112,16 @@ class Run:
 
     @property
     def complete(self) -> bool:
-        """Ended normally with Table 2's rows: a column of the numeric tables."""
-        return self.outcome.ok and bool(self.table)
+        """Table 2's rows over the whole trajectory: a column of the numeric tables. The run
+        ended normally, or its trip came only after the trajectory's end (during the end-of-run
+        stop; it is reported as well)."""
+        o = self.outcome
+        after_the_end = (
+            o.cycle is not None
+            and o.active_cycle is not None
+            and o.cycle - o.active_cycle >= self.stats.get("trajectory_cycles", math.inf)
+        )
+        return bool(self.table) and (o.ok or after_the_end)
 
     def entry(self) -> dict[str, Any]:
         """The run in ``results.json``: the rows it reached, and its ``"trip"`` if any."""
@@ -428,19 +437,20 @@ def _fmt(x: float) -> str:
 
 
 def _tables(runs: Mapping[str, Run]) -> dict[str, dict[str, float]]:
-    """Table 2 of the runs that ended normally (the columns of a numeric table)."""
+    """Table 2 of the complete runs (:attr:`Run.complete`): the columns of a numeric table."""
     return {n: r.table for n, r in runs.items() if r.complete}
 
 
 def _table_or_note(runs: Mapping[str, Run], paper_keys: Mapping[str, str] | None = None) -> str:
     tables = _tables(runs)
     if not tables:
-        return "(no run ended normally with t >= 1 s: no table)"
+        return "(no run covered the trajectory to its end: no table)"
     return comparison_markdown(tables, paper_keys)
 
 
 def outcome_rows(runs: Mapping[str, Run]) -> str:
-    """A table row per run that did not end normally: its trip's reason, SYNC cycle, time."""
+    """A table row per run that did not end normally: its trip's reason, SYNC cycle, time
+    (its Table 2 rows are in the numeric tables only if the trip came after the trajectory)."""
     lines = [
         "| run | ended | SYNC cycle | t (s) | reason |",
         "|---|---|---|---|---|",
@@ -450,6 +460,8 @@ def outcome_rows(runs: Mapping[str, Run]) -> str:
         if o.ok:
             continue
         ended = "never active" if o.never_active else "trip"
+        if run.complete:
+            ended = "trip after the trajectory (its rows are in the table)"
         cycle = "-" if o.cycle is None else str(o.cycle)
         t_s = "-" if o.t_s is None else f"{o.t_s:.3f}"
         lines.append(f"| {n} | {ended} | {cycle} | {t_s} | {o.reason} |")
@@ -479,7 +491,7 @@ def report_markdown(
     ]
     if stopped:
         lines += [
-            "## Runs that did not end normally (not in the table)",
+            "## Runs that did not end normally",
             "",
             stopped,
             "",
@@ -664,7 +676,7 @@ def beyond_markdown(
         "",
     ]
     if stopped:
-        lines += ["Runs that did not end normally (not in the table above):", "", stopped, ""]
+        lines += ["Runs that did not end normally:", "", stopped, ""]
     lines += [
         "Against our nominal runs (worst row of each group; nominal in parentheses):",
         "",
@@ -719,7 +731,7 @@ def write_outputs(
     md = _table_or_note(runs)
     stopped = outcome_rows(runs)
     if stopped:
-        md += "\n\nRuns that did not end normally (not in the table):\n\n" + stopped
+        md += "\n\nRuns that did not end normally:\n\n" + stopped
     (out_dir / "table2.md").write_text(md + "\n", encoding="utf-8")
     files.append(out_dir / "table2.md")
     command = f"hil compare --duration-s {base.duration_s:g}" + (" --beyond" if beyond else "")

@@ -238,7 +238,12 @@ def test_beyond_tables_report_a_tripped_run_as_a_row() -> None:
         "as@250Hz": _run("as@250Hz", 60, tripped),
         "as@500Hz": _run("as@500Hz", 0, never),
     }
+    late = Outcome("fault", 3, "stop complete after: end of run; then velocity: leg 4", 160, 1.57)
+    runs["as@750Hz"] = _run("as@750Hz", 150, late)  # its trip came after the trajectory
+    runs["as@750Hz"].stats["trajectory_cycles"] = 150
     text = beyond_markdown("rate", "A-S at three rates", runs, {"as": runs["as@1000Hz"]})
+    assert "ours as@750Hz" in text  # a complete trajectory: its rows count
+    assert "| as@750Hz | trip after the trajectory (its rows are in the table) | 160 |" in text
     assert "ours as@1000Hz" in text and "ours as@250Hz" not in text  # only runs that ended
     assert (
         "| as@250Hz | trip | 153 | 0.600 | force: leg 2: force at the limit for 20 cycles |" in text
@@ -248,7 +253,11 @@ def test_beyond_tables_report_a_tripped_run_as_a_row() -> None:
     assert "- as@250Hz: stopped on a trip at SYNC cycle 153" in text
     result = CompareResult({"as": runs["as@1000Hz"]}, {"rate_as": runs}, 1.0, [])
     assert result.failed == {}
-    assert list(result.beyond_failed) == ["rate_as/as@250Hz", "rate_as/as@500Hz"]
+    assert list(result.beyond_failed) == [
+        "rate_as/as@250Hz",
+        "rate_as/as@500Hz",
+        "rate_as/as@750Hz",
+    ]
 
 
 def test_a_comparison_shorter_than_table2_is_refused_before_it_runs(tmp_path: Path) -> None:
