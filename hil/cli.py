@@ -544,12 +544,13 @@ def _run_run(args: argparse.Namespace) -> int:
         )
     except LockstepTimeoutError as exc:
         raise _alone_on_virtual(args, exc) from exc
-    _print_stats(stats, args.stats_out)
     outcome = run_outcome(
         stats.extra,
         period_s=profile.period_s,
         start_s=build_trajectory(cfg).start_s,  # type: ignore[arg-type]
     )
+    stats.extra["outcome"] = "normal end" if outcome.ok else outcome.as_dict()
+    _print_stats(stats, args.stats_out)
     return EXIT_OK if outcome.ok else _failed(args, outcome)
 
 
@@ -604,8 +605,9 @@ def _run_emulate(args: argparse.Namespace) -> int:
         )
     except LockstepTimeoutError as exc:
         raise _alone_on_virtual(args, exc) from exc
-    _print_stats(stats, args.stats_out)
     outcome = emulator_outcome(stats.extra)
+    stats.extra["outcome"] = "normal end" if outcome.ok else outcome.as_dict()
+    _print_stats(stats, args.stats_out)
     return EXIT_OK if outcome.ok else _failed(args, outcome)
 
 
@@ -871,7 +873,7 @@ def _run_replay(args: argparse.Namespace) -> int:
     return status
 
 
-_Adder = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
+_Adder = Callable[["argparse._SubParsersAction[Any]"], None]  # subcommand parsers: _Parser
 _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "busload": (_add_busload, _run_busload),
     "demo": (_add_demo, _run_demo),

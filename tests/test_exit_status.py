@@ -147,11 +147,18 @@ def test_run_and_emulate_exit_1_when_a_drive_faults_during_the_enable(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """(The master closes the cycle of the fault by its deadline, --timeout-s: the units whose
-    feedback came before the trip send no command that cycle.)"""
+    feedback came before the trip send no command that cycle.) --stats-out holds the trip."""
     common = [*_bus(tmp_path), "--duration-s", "0.2", "--config", _config(tmp_path, ENABLE_FAULT)]
+    run_stats, emulate_stats = tmp_path / "run.json", tmp_path / "emulate.json"
     assert _threads(
-        ["emulate", *common, "--timeout-s", "30"], ["run", *common, "--timeout-s", "1"]
+        ["emulate", *common, "--timeout-s", "30", "--stats-out", str(emulate_stats)],
+        ["run", *common, "--timeout-s", "1", "--stats-out", str(run_stats)],
     ) == [EXIT_PROBLEM, EXIT_PROBLEM]
+    (run_entry,) = json.loads(run_stats.read_text())  # one process
+    assert run_entry["extra"]["outcome"]["never_active"]
+    assert run_entry["extra"]["outcome"]["cycle"] == 1
+    (emulate_entry,) = json.loads(emulate_stats.read_text())
+    assert emulate_entry["extra"]["outcome"]["reason"].startswith("drive 6 faulted: EMCY 0x2310")
     err = capsys.readouterr().err
     assert "Traceback" not in err and len(err.splitlines()) == 2, err
     (emulate,) = _lines_of(err, "hil emulate")
