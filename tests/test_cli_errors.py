@@ -264,3 +264,24 @@ def test_emulated_bus_conditions_are_one_line_for_every_command(
     line = one_line(argv, USAGE, fragment, paths, capsys)
     assert f"bus: interface 'socketcan' channel '{channel}': " in line
     assert "sudo" in line or "run as a user" in line or "ip link show" in line  # the fix
+
+
+def test_an_unexpected_exception_is_one_line_too(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A bug (here: a profile loader that raises ZeroDivisionError) is still one line, exit 1,
+    and HIL_TRACEBACK=1 lets the traceback through for whoever debugs it."""
+    import hil.cli as cli
+
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise ZeroDivisionError("division by zero")
+
+    monkeypatch.setattr(cli, "load_profile", broken)
+    assert main(["busload", "--profile", "fd-1M-8M"]) == 1
+    assert capsys.readouterr().err.splitlines() == [
+        "hil busload: internal error: ZeroDivisionError: division by zero (a bug: please "
+        "report it with the command line; HIL_TRACEBACK=1 prints the traceback)"
+    ]
+    monkeypatch.setenv("HIL_TRACEBACK", "1")
+    with pytest.raises(ZeroDivisionError):
+        main(["busload", "--profile", "fd-1M-8M"])
