@@ -32,3 +32,9 @@ class LogDamagedError(HilError):
     """A log is damaged (or not a log of its format): the message gives the byte offset (or the
     frame), the region and what was read there, and what was read before it. The command line
     exits with status 1."""
+
+
+class RunError(HilError):
+    """The command started and failed on the way: a participant heard nothing for its
+    timeout, a frame could not be sent, a child process died. Exit status 1 (the run failed),
+    not 2 (a usage or configuration error)."""
