@@ -58,7 +58,7 @@ CONFIGURATION: list[tuple[list[str], int, str]] = [
     (["demo", "--out", "{out}", "--controller", "nosuch"], USAGE, "'nosuch' is not known"),
     (["demo", "--out", "{out}", "--set", "nosuch=1"], USAGE, "'nosuch': value 1 is not a known"),
     (["demo", "--out", "{out}", "--profile", "fd-1M-5M", "--rate-hz", "1000"], USAGE, "70 %"),
-    (["demo", "--out", "{out}", "--substeps", "0"], USAGE, "'substeps': value 0"),
+    (["demo", "--out", "{out}", "--substeps", "0"], USAGE, "'substeps' (--substeps): value 0"),
     (["demo", "--out", "{out}", "--rt-priority", "5"], USAGE, "need --realtime"),
     (["demo", "--out", "{out}", "--realtime", "--sync", "kernel"], USAGE, "broadcast manager"),
     (["emulate", "--rt-priority", "5"], USAGE, "--rt-priority and --cpu need --realtime"),

@@ -45,11 +45,19 @@ code = "over_temperature"
 """
 """A trip after t = 1 s: Table 2's rows up to it exist."""
 
-ENABLE_IN_2_CYCLES = """
+ENABLE_BLOCKED = """
 [monitor]
-enable = { timeout_cycles = 2 }
+enable = { timeout_cycles = 4 }
+
+[[faults.fault]]
+kind = "drop"
+messages = ["UNIT_1"]
+direction = "rx"
+from_cycle = 0
+to_cycle = 8
 """
-"""The handshake takes 3 cycles: the enable check stops it at cycle 2, no drive faults."""
+"""Drive 1 hears no command (its controlword) in the first cycles: the enable check (4 cycles,
+the handshake's least) stops the enable, no drive faults."""
 
 
 def _config(tmp_path: Path, text: str) -> str:
@@ -172,7 +180,7 @@ def test_run_and_emulate_exit_1_when_a_drive_faults_during_the_enable(
 def test_emulate_exits_1_when_the_drives_were_never_enabled(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    cfg = _config(tmp_path, ENABLE_IN_2_CYCLES)
+    cfg = _config(tmp_path, ENABLE_BLOCKED)
     common = [*_bus(tmp_path), "--duration-s", "0.2", "--config", cfg, "--timeout-s", "20"]
     assert _threads(["emulate", *common], ["run", *common]) == [EXIT_PROBLEM, EXIT_PROBLEM]
     err = capsys.readouterr().err
@@ -181,7 +189,7 @@ def test_emulate_exits_1_when_the_drives_were_never_enabled(
         "hil emulate: never became active: the drives were never all in operation enabled"
     )
     (run,) = _lines_of(err, "hil run")
-    assert run.startswith("hil run: never became active: stopped at SYNC cycle 2: enable: ")
+    assert run.startswith("hil run: never became active: stopped at SYNC cycle 4: enable: ")
 
 
 def test_a_stop_the_controller_decides_exits_1_from_run_and_0_from_emulate(
