@@ -29,8 +29,12 @@ Open choices (documented where implemented):
 
 Joint space (:class:`JointTrajectory`): ``q^d`` is the leg *length* (m) from
 ``Kinematics.leg_rates``. ``JointTrajectory.sample`` costs about 0.1 ms (numpy kinematics), too
-much for the 1 kHz cycle, so :meth:`JointTrajectory.tabulate` precomputes a :class:`JointTable`
-at the control period over the run: deterministic, and a cycle's lookup is O(1).
+much for the 1 kHz cycle; :meth:`JointTrajectory.evaluate` computes many times at once
+(:meth:`WorkspaceTrajectory.sample_many` and ``Kinematics.leg_rates_many``, bit-identical to
+``sample`` row by row, about 2 us per row). A run evaluates its trajectory in blocks of cycles
+as it reaches them (:class:`hil.joint_window.JointWindow`: memory independent of the run's
+length); :meth:`JointTrajectory.tabulate` still precomputes a whole :class:`JointTable` (tests,
+short experiments).
 """
 
 from __future__ import annotations
@@ -86,19 +90,46 @@ class WorkspaceTrajectory(ABC):
     def end_s(self) -> float:
         """Time after which the pose is held constant."""
 
+    @property
+    def settled_s(self) -> float:
+        """From this time on every sample is the same (the hold): ``end_s`` unless a blend
+        reaches past it."""
+        return self.end_s
+
     def sample(self, t_s: float) -> Sample:
         """``(P, P_dot, P_ddot)`` at ``t_s`` (new arrays; t before ``start_s`` is refused)."""
+        self._check_time(t_s)
+        return self._sample(max(float(t_s), self.start_s))
+
+    def sample_many(self, times_s: ArrayLike) -> Sample:
+        """``(P, P_dot, P_ddot)`` at each of ``times_s``, ``(N, 6)`` each: row k is
+        ``sample(times_s[k])`` bit for bit (vectorised where the class can, else one
+        :meth:`sample` per time)."""
+        t = np.asarray(times_s, dtype=float).reshape(-1)
+        if len(t) == 0:
+            return np.zeros((0, 6)), np.zeros((0, 6)), np.zeros((0, 6))
+        if not np.all(np.isfinite(t)):
+            self._check_time(float(t[~np.isfinite(t)][0]))
+        self._check_time(float(t.min()))
+        return self._sample_many(np.maximum(t, self.start_s))
+
+    def _check_time(self, t_s: float) -> None:
         if not math.isfinite(t_s):
             raise TrajectoryError(f"time t_s = {t_s!r} must be finite")
         if t_s < self.start_s - TIME_EPS_S:
             raise TrajectoryError(
                 f"time t_s = {t_s!r} s is before the trajectory's start {self.start_s!r} s"
             )
-        return self._sample(max(float(t_s), self.start_s))
 
     @abstractmethod
     def _sample(self, t_s: float) -> Sample:
         """Compute the sample (``t_s`` already checked)."""
+
+    def _sample_many(self, times_s: FloatArray) -> Sample:
+        """Compute the samples (times checked and clamped to ``start_s``); a subclass may
+        vectorise it, with the same floating-point operations as :meth:`_sample`."""
+        rows = [self._sample(float(t)) for t in times_s]
+        return tuple(np.array([r[i] for r in rows]).reshape(-1, 6) for i in range(3))  # type: ignore[return-value]
 
 
 class HoldTrajectory(WorkspaceTrajectory):
@@ -118,6 +149,10 @@ class HoldTrajectory(WorkspaceTrajectory):
 
     def _sample(self, t_s: float) -> Sample:
         return self._pose.copy(), np.zeros(6), np.zeros(6)
+
+    def _sample_many(self, times_s: FloatArray) -> Sample:
+        n = len(times_s)
+        return np.tile(self._pose, (n, 1)), np.zeros((n, 6)), np.zeros((n, 6))
 
 
 class PiecewiseLinearTrajectory(WorkspaceTrajectory):
@@ -167,6 +202,10 @@ class PiecewiseLinearTrajectory(WorkspaceTrajectory):
         return self._t_list[-1]
 
     @property
+    def settled_s(self) -> float:
+        return self._t_list[-1] + 0.5 * self._blend_s  # the stop's blend ends there
+
+    @property
     def blend_s(self) -> float:
         return self._blend_s
 
@@ -184,6 +223,57 @@ class PiecewiseLinearTrajectory(WorkspaceTrajectory):
         j = bisect.bisect_right(t, t_s + TIME_EPS_S) - 1
         v = self._v[j]
         return self._p[j] + v * (t_s - t[j]), v.copy(), np.zeros(6)
+
+    def _sample_many(self, times_s: FloatArray) -> Sample:
+        """:meth:`_sample` for every time, elementwise in the same order of operations."""
+        t, ts = self._t, times_s
+        # segment j with t_j <= t < t_{j+1}; at a corner (within TIME_EPS_S) the right-hand one
+        j = np.searchsorted(t, ts + TIME_EPS_S, side="right") - 1
+        v = self._v[j]
+        pose = self._p[j] + v * (ts - t[j])[:, None]
+        rate = v.copy()
+        accel = np.zeros((len(ts), 6))
+        b = self._blend_s
+        if b > 0.0 and len(t) > 1:
+            half = 0.5 * b
+            k = np.searchsorted(t, ts, side="left")
+            corner = np.full(len(ts), -1)
+            for cand in (k - 1, k):  # the first window that holds t, as _sample() tries them
+                c = np.clip(cand, 0, len(t) - 1)
+                tc = t[c]
+                inside = (
+                    (cand >= 1)
+                    & (cand < len(t))
+                    & (corner < 0)
+                    & (tc - half - TIME_EPS_S <= ts)
+                    & (ts < tc + half - TIME_EPS_S)
+                )
+                corner[inside] = c[inside]
+            rows = np.flatnonzero(corner >= 0)
+            if len(rows):
+                pose[rows], rate[rows], accel[rows] = self._blend_many(corner[rows], ts[rows])
+        return pose, rate, accel
+
+    def _blend_many(self, k: NDArray[np.intp], ts: FloatArray) -> Sample:
+        """:meth:`_blend` for corners ``k`` at times ``ts`` (elementwise, same operations)."""
+        b = self._blend_s
+        v0, v1 = self._v[k - 1], self._v[k]
+        dv = v1 - v0
+        tau = np.minimum(np.maximum(ts - (self._t[k] - 0.5 * b), 0.0), b)
+        p_start = self._p[k] - v0 * (0.5 * b)
+        if self._blend_shape == "parabolic":
+            return (
+                p_start + v0 * tau[:, None] + dv * (0.5 * tau * tau / b)[:, None],
+                v0 + dv * (tau / b)[:, None],
+                dv / b,
+            )
+        s = tau / b
+        s2 = s * s
+        return (
+            p_start + v0 * tau[:, None] + dv * (b * (s2 * s - 0.5 * s2 * s2))[:, None],
+            v0 + dv * (3.0 * s2 - 2.0 * s2 * s)[:, None],
+            dv * (6.0 * (s - s2) / b)[:, None],
+        )
 
     def _blend(self, k: int, t_s: float) -> Sample:
         b = self._blend_s
@@ -239,6 +329,19 @@ class SampledTrajectory(WorkspaceTrajectory):
     @property
     def end_s(self) -> float:
         return self._t_list[-1]
+
+    def _sample_many(self, times_s: FloatArray) -> Sample:
+        t, ts = self._t, times_s
+        n = len(ts)
+        pose, rate, accel = np.tile(self._p[-1], (n, 1)), np.zeros((n, 6)), np.zeros((n, 6))
+        rows = np.flatnonzero(ts < t[-1] - TIME_EPS_S)  # the others hold the last pose
+        if len(rows):
+            tr = ts[rows]
+            j = np.searchsorted(t, tr + TIME_EPS_S, side="right") - 1
+            w = ((tr - t[j]) / (t[j + 1] - t[j]))[:, None]
+            for out, a in ((pose, self._p), (rate, self._pd), (accel, self._pdd)):
+                out[rows] = a[j] + w * (a[j + 1] - a[j])
+        return pose, rate, accel
 
     def _sample(self, t_s: float) -> Sample:
         t = self._t_list
@@ -352,6 +455,23 @@ class JointTrajectory:
         q, q_dot, q_ddot = self._kinematics.leg_rates(pose, rate, accel)
         return q.copy(), q_dot.copy(), q_ddot.copy()
 
+    def evaluate(self, times_s: ArrayLike) -> Sample:
+        """``(q^d, q_dot^d, q_ddot^d)`` at each time, ``(N, 6)`` each; row k is
+        ``sample(times_s[k])`` bit for bit (``Kinematics.leg_rates_many``), about 2 us a row."""
+        pose, rate, accel = self._workspace.sample_many(times_s)
+        return self._kinematics.leg_rates_many(pose, rate, accel)
+
+    def step_count(self, period_s: float, end_s: float) -> int:
+        """Steps ``start_s + k period_s`` for ``k = 0 .. round(...)`` up to ``end_s``."""
+        period = _finite("period_s", period_s)
+        if period <= 0:
+            raise TrajectoryError(f"period_s: value {period_s!r} must be > 0")
+        start = self._workspace.start_s
+        end = _finite("end_s", end_s)
+        if end < start:
+            raise TrajectoryError(f"end_s: value {end_s!r} is before the start {start!r} s")
+        return math.floor((end - start) / period + 1e-9) + 1
+
     def tabulate(
         self,
         period_s: float,
@@ -365,29 +485,26 @@ class JointTrajectory:
         the leg, the time, the length and the limit.
         """
         period = _finite("period_s", period_s)
-        if period <= 0:
-            raise TrajectoryError(f"period_s: value {period_s!r} must be > 0")
         start = self._workspace.start_s
-        end = _finite("end_s", end_s)
-        if end < start:
-            raise TrajectoryError(f"end_s: value {end_s!r} is before the start {start!r} s")
-        n = math.floor((end - start) / period + 1e-9) + 1
+        n = self.step_count(period_s, end_s)
         times = start + period * np.arange(n)
-        q = np.empty((n, 6))
-        q_dot = np.empty((n, 6))
-        q_ddot = np.empty((n, 6))
-        for k, t in enumerate(times):
-            q[k], q_dot[k], q_ddot[k] = self.sample(float(t))
+        q, q_dot, q_ddot = self.evaluate(times)
         if stroke_m is not None:
-            lo, hi = stroke_m
-            for bound, bad in ((lo, q < lo), (hi, q > hi)):
-                if bad.any():
-                    k, leg = (int(x) for x in np.argwhere(bad)[0])
-                    raise TrajectoryError(
-                        f"desired length of leg {leg + 1} at t = {times[k]:.6g} s is "
-                        f"{q[k, leg]:.6f} m, outside the stroke limit {bound} m"
-                    )
+            check_stroke(q, times, stroke_m)
         return JointTable(start, period, q, q_dot, q_ddot)
+
+
+def check_stroke(q_m: FloatArray, times_s: FloatArray, stroke_m: tuple[float, float]) -> None:
+    """Refuse desired lengths ``q_m`` (rows at ``times_s``) outside the stroke ``(min, max)``,
+    naming the leg, the time, the length and the limit."""
+    lo, hi = stroke_m
+    for bound, bad in ((lo, q_m < lo), (hi, q_m > hi)):
+        if bad.any():
+            k, leg = (int(x) for x in np.argwhere(bad)[0])
+            raise TrajectoryError(
+                f"desired length of leg {leg + 1} at t = {times_s[k]:.6g} s is "
+                f"{q_m[k, leg]:.6f} m, outside the stroke limit {bound} m"
+            )
 
 
 class JointTable:

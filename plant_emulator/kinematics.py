@@ -135,6 +135,66 @@ class Kinematics:
         )
         return length, l_dot, l_ddot
 
+    def leg_rates_many(
+        self, poses: ArrayLike, pose_rates: ArrayLike, pose_accels: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """:meth:`leg_rates` of N samples at once: ``(N, 6)`` in, three ``(N, 6)`` out.
+
+        Row k equals ``leg_rates(poses[k], pose_rates[k], pose_accels[k])`` bit for bit (the
+        same operations in the same order: each sample's ``R t_i`` and ``E @ rates`` are the
+        same BLAS calls, stacked; ``tests/test_trajectory.py`` checks it), for about 1-2 us per
+        sample instead of about 90 us: what lets a joint trajectory be evaluated in blocks
+        during the run (:mod:`hil.joint_window`) instead of tabled for the whole run.
+        """
+        p = np.asarray(poses, dtype=float).reshape(-1, 6)
+        pd = np.asarray(pose_rates, dtype=float).reshape(-1, 6)
+        pdd = np.asarray(pose_accels, dtype=float).reshape(-1, 6)
+        n = len(p)
+        a, b, g = p[:, 3], p[:, 4], p[:, 5]
+        ca, sa, cb, sb, cg, sg = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(g), np.sin(g)
+        rot = np.empty((n, 3, 3))  # rotation(), per sample
+        rot[:, 0, 0] = cg * cb
+        rot[:, 0, 1] = cg * sb * sa - sg * ca
+        rot[:, 0, 2] = cg * sb * ca + sg * sa
+        rot[:, 1, 0] = sg * cb
+        rot[:, 1, 1] = sg * sb * sa + cg * ca
+        rot[:, 1, 2] = sg * sb * ca - cg * sa
+        rot[:, 2, 0] = -sb
+        rot[:, 2, 1] = cb * sa
+        rot[:, 2, 2] = cb * ca
+        r = np.matmul(self.top[None], rot.transpose(0, 2, 1))  # legs(): top @ R.T
+        s = p[:, None, :3] + r - self.base
+        length = np.sqrt(np.einsum("nij,nij->ni", s, s))
+        unit = s / length[:, :, None]
+        e = np.zeros((n, 3, 3))  # euler_rate_matrix()
+        e[:, 0, 0] = cg * cb
+        e[:, 0, 1] = -sg
+        e[:, 1, 0] = sg * cb
+        e[:, 1, 1] = cg
+        e[:, 2, 0] = -sb
+        e[:, 2, 2] = 1.0
+        bd, gd = pd[:, 4], pd[:, 5]
+        e_dot = np.zeros((n, 3, 3))  # euler_rate_matrix_dot()
+        e_dot[:, 0, 0] = -sg * gd * cb - cg * sb * bd
+        e_dot[:, 0, 1] = -cg * gd
+        e_dot[:, 1, 0] = cg * gd * cb - sg * sb * bd
+        e_dot[:, 1, 1] = -sg * gd
+        e_dot[:, 2, 0] = -cb * bd
+        rates = pd[:, 3:, None]
+        omega = np.matmul(e, rates)[..., 0]
+        omega_dot = np.matmul(e, pdd[:, 3:, None])[..., 0] + np.matmul(e_dot, rates)[..., 0]
+        w_r = np.cross(omega[:, None, :], r)
+        s_dot = pd[:, None, :3] + w_r
+        s_ddot = (
+            pdd[:, None, :3] + np.cross(omega_dot[:, None, :], r) + np.cross(omega[:, None, :], w_r)
+        )
+        l_dot = np.einsum("nij,nij->ni", unit, s_dot)
+        l_ddot = (
+            np.einsum("nij,nij->ni", unit, s_ddot)
+            + (np.einsum("nij,nij->ni", s_dot, s_dot) - l_dot**2) / length
+        )
+        return length, l_dot, l_ddot
+
     def forward(
         self,
         lengths: ArrayLike,
