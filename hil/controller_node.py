@@ -50,8 +50,10 @@ from typing import Any
 
 import can
 
+from hil.bounded_log import BoundedLog
 from hil.controllers.base import Desired, Exchange, LegUnit, Measurement
 from hil.errors import ConfigError
+from hil.joint_window import DesiredRows, LegColumn, TabledRows
 from hil.lifecycle import Lifecycle, Phase
 from hil.monitor import Monitor, Trip
 from hil.protocol.cia402 import (
@@ -106,9 +108,9 @@ _NO_EVENTS: Mapping[str, int] = MappingProxyType(
     dict.fromkeys(("counter_jump", "stale", "crc_failure", "sync_overrun"), 0)
 )
 
-CycleHook = Callable[[int, int, float, LegUnit], None]
-"""Called after each command of the control law on the trajectory: (trajectory step, leg,
-force_n, unit) -- for logging only. The step is the cycle minus the activation cycle."""
+CycleHook = Callable[[int, int, int, float, LegUnit], None]
+"""Called after each command of the control law on the trajectory: (cycle, trajectory step,
+leg, force_n, unit) -- for logging only. The step is the cycle minus the activation cycle."""
 
 
 def _never(msg: can.Message) -> None:
@@ -139,7 +141,7 @@ class LegPort:
 
     leg: int
     unit: LegUnit
-    desired: tuple[Desired, ...]  # this leg's q^d, q_dot^d, q_ddot^d per cycle (own copy)
+    desired: LegColumn  # this leg's q^d, q_dot^d, q_ddot^d per trajectory step
     prev_leg: int
     next_leg: int
     received: dict[int, dict[int, Exchange]] = field(default_factory=dict)  # leg -> cycle -> ex
@@ -148,7 +150,7 @@ class LegPort:
     done_cycle: int = -1
     stats: PortStats = field(default_factory=PortStats)
     # units with needs_all_feedback: every leg's desired rows and this cycle's measurements
-    desired_all: tuple[tuple[Desired, ...], ...] | None = None
+    desired_all: DesiredRows | None = None
     observed: dict[int, Measurement] = field(default_factory=dict)
     observed_cycle: int = -1
     others_missing: int = 0  # other legs' feedback frames missing at prepare time
@@ -197,7 +199,7 @@ class ControllerNode:
     def __init__(
         self,
         units: dict[int, LegUnit],
-        desired: Sequence[tuple[Desired, ...]],
+        desired: DesiredRows | Sequence[tuple[Desired, ...]],
         bus: can.BusABC,
         protocol: Protocol,
         *,
@@ -220,7 +222,7 @@ class ControllerNode:
         self.sync_master = sync_master
         self.on_command = on_command
         self.cycle = -1
-        self.rejected: list[str] = []
+        self.rejected: BoundedLog[str] = BoundedLog()  # details; counts in ``rejections``
         self.rejections: Counter[str] = Counter()
         self.own_echoes = 0
         force_sig = protocol.message((UNIT if fd else COMMAND).format(leg=1)).signal("force_n")
@@ -235,7 +237,8 @@ class ControllerNode:
         self._feedback_all: dict[int, tuple[int, list[LegPort]]] = {}  # fid -> (leg, ports)
         self._exchange: dict[int, tuple[int, list[LegPort]]] = {}  # frame id -> (leg, ports)
         self._commands_seen: dict[int, set[int]] = {}
-        self.desired_rows = tuple(tuple(row) for row in desired)
+        # by trajectory step (hil.joint_window: evaluated in blocks as the run reaches them)
+        self.desired_rows = desired if isinstance(desired, DesiredRows) else TabledRows(desired)
         self.steps = len(self.desired_rows)  # trajectory length, cycles
         fb_pattern = FEEDBACK_FD if fd else FEEDBACK
         ex_pattern = UNIT if fd else EXCHANGE
@@ -243,7 +246,7 @@ class ControllerNode:
             if not 1 <= leg <= leg_count:
                 raise ConfigError(f"legs: value {leg} outside 1 .. {leg_count}")
             prev_leg, next_leg = neighbours(leg, leg_count)
-            port = LegPort(leg, unit, tuple(row[leg - 1] for row in desired), prev_leg, next_leg)
+            port = LegPort(leg, unit, self.desired_rows.column(leg), prev_leg, next_leg)
             self.ports[leg] = port
             if unit.needs_all_feedback:
                 port.desired_all = self.desired_rows
@@ -339,7 +342,7 @@ class ControllerNode:
         self.finished = False
         self._final_controlword = CONTROLWORD[Command.DISABLE_VOLTAGE]
         self.stop_log: list[tuple[int, str]] = []  # (cycle, stop phase entered)
-        self.emcy_received: list[dict[str, int]] = []
+        self.emcy_received: BoundedLog[dict[str, int]] = BoundedLog()
         self._emcy_text: dict[int, str] = {}  # leg -> the last EMCY's description
         self._events_seen: dict[str, int] = {}
         self._overruns = 0
@@ -506,8 +509,7 @@ class ControllerNode:
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
             self.rejections[result.reason.value] += 1
-            if len(self.rejected) < 1000:
-                self.rejected.append(str(result))
+            self.rejected.append(str(result))
             return
         if hot is not None:  # a hot frame the receiver left to decode() (first frame, a jump)
             decoded = result.values
@@ -582,8 +584,7 @@ class ControllerNode:
         values = {k: int(v) for k, v in emcy.values.items()}
         values["leg"] = leg
         values["cycle"] = self.cycle
-        if len(self.emcy_received) < 1000:
-            self.emcy_received.append(values)
+        self.emcy_received.append(values)
         code = values["error_code"]
         if code == EmcyCode.NO_ERROR:
             self._emcy_text.pop(leg, None)  # error reset
@@ -627,11 +628,10 @@ class ControllerNode:
         sync = self._sync_cycles.update(counter)
         if sync.stale:
             self.rejections["stale_sync"] += 1
-            if len(self.rejected) < 1000:
-                self.rejected.append(
-                    f"SYNC counter {counter} (cycle {sync.cycle}) after cycle {self.cycle}: "
-                    "a repeat or an older SYNC, ignored"
-                )
+            self.rejected.append(
+                f"SYNC counter {counter} (cycle {sync.cycle}) after cycle {self.cycle}: "
+                "a repeat or an older SYNC, ignored"
+            )
             return
         self._on_sync(sync.cycle)
 
@@ -777,7 +777,7 @@ class ControllerNode:
         # else its desired values. Duration: from every leg's desired speed, so that nodes
         # hosting different legs stop together; after a trip also from the measured speeds.
         step = self.step_of(cycle) or 0
-        row = self.desired_rows[min(max(step, 0), self.steps - 1)] if self.steps else ()
+        row = self.desired_rows.row(min(max(step, 0), self.steps - 1)) if self.steps else ()
         fastest = max((abs(d.q_dot_m_s) for d in row), default=0.0)
         observed: dict[int, Measurement] = {}
         for port in self._command_watch:
@@ -863,9 +863,7 @@ class ControllerNode:
         if lifecycle.phase is _STOPPING and self.ramp is not None:
             return self.ramp.desired(port.leg, cycle)
         active = lifecycle.active_cycle  # step_of(cycle)
-        if active is None or not 0 <= cycle - active < len(port.desired):
-            return None
-        return port.desired[cycle - active]
+        return None if active is None else port.desired.at(cycle - active)
 
     def _desired_row(self, cycle: int) -> tuple[Desired, ...] | None:
         if self.phase is _STOPPING and self.ramp is not None:
@@ -874,7 +872,7 @@ class ControllerNode:
         step = self.step_of(cycle)
         if step is None or not 0 <= step < self.steps:
             return None
-        return self.desired_rows[step]
+        return self.desired_rows.row(step)
 
     def _on_feedback(self, port: LegPort, values: tuple[Any, ...]) -> None:
         """A unit's own FEEDBACK frame: (alive counter, status, position, velocity)."""
@@ -1060,12 +1058,15 @@ class ControllerNode:
         desired: Desired | None
         if lifecycle.phase is _STOPPING and self.ramp is not None:
             desired = self.ramp.desired(port.leg, k)
-        else:  # _desired(), inline
+        else:  # _desired(), inline: the column's current block, else the next one
             active = lifecycle.active_cycle
-            rows = port.desired
-            desired = (
-                rows[k - active] if active is not None and 0 <= k - active < len(rows) else None
-            )
+            if active is None:
+                desired = None
+            else:
+                column = port.desired
+                block = column.block
+                i = k - active - column.start
+                desired = block[i] if 0 <= i < len(block) else column.at(k - active)
         if desired is None:
             self._send_passive(port)
             return
@@ -1171,7 +1172,7 @@ class ControllerNode:
         if active is not None and lifecycle.phase is _ACTIVE:
             step = self.cycle - active
             if 0 <= step < self.steps:
-                self.on_command(step, port.leg, force, port.unit)
+                self.on_command(self.cycle, step, port.leg, force, port.unit)
 
     @staticmethod
     def _clip(value: float, limit: float, port: LegPort, what: str) -> float:
@@ -1182,6 +1183,15 @@ class ControllerNode:
         else:
             port.stats.exchange_saturated += 1
         return math.copysign(limit, value)
+
+    def in_slack(self, until: float) -> None:
+        """Slack work (a realtime master, once the cycle's commands are out): the desired
+        trajectory's next block computed ahead (:mod:`hil.joint_window`) if it fits before
+        ``until`` (``time.monotonic()``); otherwise it is computed when its first step comes."""
+        active = self.lifecycle.active_cycle
+        step = -1 if active is None else self.cycle - active  # before activation: block 0
+        if step < self.steps:
+            self.desired_rows.prefetch(step, until)
 
     def on_deadline(self) -> None:
         """The cycle's traffic is over (lock-step quiescence, or a timeout): units still

@@ -43,21 +43,21 @@ from can.interfaces.virtual import VirtualBus
 from hil.controller_node import ControllerNode, CycleHook
 from hil.controllers.base import (
     MODEL_PARAMS_KEY,
-    Desired,
     LegUnit,
     is_model_based,
     make_leg_units,
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import HilError
+from hil.joint_window import JointWindow
 from hil.protocol.busload import check_budget
 from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
 from hil.protocol.profiles import Profile, load_profile
 from hil.protocol.schedule import heartbeat_due
 from hil.record import McapRecorder, record_truth
-from hil.runlog import RunLog
-from hil.trajectory import JointTable, JointTrajectory, WorkspaceTrajectory, paper_trajectory
+from hil.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
+from hil.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
 from plant_emulator.errors import ParameterError
 from plant_emulator.faults import FaultPlan
@@ -195,6 +195,10 @@ class LoopConfig:
     stop_at_end: bool = True  # end the run with the safe stop (ramp, quick stop, brake)
     kill_controller_at_cycle: int | None = None  # lock-step: the controller process dies here
     dbc_path: Path | None = None  # None: the shipped DBC (any DBC must pass the contract)
+    # memory of a long run (hil.runlog): the run log keeps at most this many rows (every
+    # cycle up to it, evenly decimated beyond), the recorder tap the first this many payloads
+    # of each identifier (the digests cover every frame)
+    log_max_rows: int = RUNLOG_MAX_ROWS
 
 
 @dataclass
@@ -202,11 +206,16 @@ class RunResult:
     config: LoopConfig
     profile: Profile
     log: RunLog
-    frames: dict[int, list[bytes]]  # per identifier, the payloads in bus order (recorder tap)
+    # per identifier, the payloads in bus order (recorder tap): the first
+    # ``config.log_max_rows`` of each (``stats["frames_not_kept"]`` counts the others)
+    frames: dict[int, list[bytes]]
     stats: dict[str, Any]
+    frame_digests: dict[int, str] = field(default_factory=dict)  # of every frame (the tap's)
 
     def digest(self) -> dict[int, str]:
         """sha256 of each identifier's payload sequence (for determinism checks)."""
+        if self.frame_digests:
+            return dict(sorted(self.frame_digests.items()))
         return {
             fid: hashlib.sha256(b"".join(p for p in payloads)).hexdigest()
             for fid, payloads in sorted(self.frames.items())
@@ -214,22 +223,59 @@ class RunResult:
 
 
 class RecorderTap:
-    """A passive participant with its own bus: sees every frame, records raw and decoded."""
+    """A passive participant with its own bus: sees every frame, records raw and decoded.
+
+    It keeps the first ``keep`` payloads of each identifier (``frames``) and the sha256 of
+    every payload sequence (:meth:`digests`): hashed at the end while every payload is kept,
+    and from the first one past ``keep`` on as they come (so a run of hours holds ``keep``
+    payloads per identifier, and its digests are exact)."""
 
     def __init__(
-        self, bus: can.BusABC, protocol: Protocol, recorder: McapRecorder | None, bus_name: str
+        self,
+        bus: can.BusABC,
+        protocol: Protocol,
+        recorder: McapRecorder | None,
+        bus_name: str,
+        *,
+        keep: int = RUNLOG_MAX_ROWS,
     ) -> None:
         self.bus = bus
         self.decoder = protocol.decoder()
         self.recorder = recorder
         self.bus_name = bus_name
         self.frames: dict[int, list[bytes]] = {}
+        self.keep = keep
+        self.not_kept = 0
+        self._overflow: dict[int, Any] = {}  # identifier -> sha256 of its payloads so far
         self.count = 0
         self._units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
 
+    def digests(self) -> dict[int, str]:
+        """sha256 of each identifier's payload sequence, every frame included."""
+        out = {}
+        for fid, payloads in self.frames.items():
+            running = self._overflow.get(fid)
+            out[fid] = (
+                running.copy().hexdigest()
+                if running is not None
+                else hashlib.sha256(b"".join(payloads)).hexdigest()
+            )
+        return out
+
     def handle(self, msg: can.Message) -> None:
         self.count += 1
-        self.frames.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
+        data = bytes(msg.data)
+        kept = self.frames.get(msg.arbitration_id)
+        if kept is None:
+            kept = self.frames[msg.arbitration_id] = []
+        if len(kept) < self.keep:
+            kept.append(data)
+        else:
+            running = self._overflow.get(msg.arbitration_id)
+            if running is None:  # the kept ones first, then every later payload as it comes
+                running = self._overflow[msg.arbitration_id] = hashlib.sha256(b"".join(kept))
+            running.update(data)
+            self.not_kept += 1
         if self.recorder is None:
             return
         self.recorder.record_frame(self.bus_name, msg)
@@ -290,8 +336,7 @@ class RunSetup:
     protocol: Protocol
     params: PlatformParams
     workspace: WorkspaceTrajectory
-    table: JointTable
-    desired: list[tuple[Desired, ...]]
+    desired: JointWindow  # the joint trajectory by step, evaluated in blocks (bounded memory)
     start_pose: np.ndarray
     plant_params: PlatformParams | None = None  # None: the plant is ``params`` too
 
@@ -369,11 +414,14 @@ def prepare(cfg: LoopConfig) -> RunSetup:
     params = load_params(cfg.params_path)
     workspace = build_trajectory(cfg)
     kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
-    table = JointTrajectory(workspace, kinematics).tabulate(
-        profile.period_s,
-        workspace.start_s + cfg.duration_s,
-        stroke_m=(params.stroke_min_m, params.stroke_max_m),
-    )
+    joint = JointTrajectory(workspace, kinematics)
+    steps = joint.step_count(profile.period_s, workspace.start_s + cfg.duration_s)
+    desired = JointWindow(joint, profile.period_s, steps)
+    desired.check_stroke((params.stroke_min_m, params.stroke_max_m))
+    if isinstance(cfg.log_max_rows, bool) or not isinstance(cfg.log_max_rows, int):
+        raise HilError(f"log_max_rows: value {cfg.log_max_rows!r} must be an integer >= 1")
+    if cfg.log_max_rows < 1:
+        raise HilError(f"log_max_rows: value {cfg.log_max_rows!r} is below the limit 1")
     start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
     if not 0.0 <= cfg.frame_loss < 1.0:
         raise HilError(f"frame_loss: value {cfg.frame_loss!r} outside 0 .. 1 (a probability)")
@@ -385,8 +433,7 @@ def prepare(cfg: LoopConfig) -> RunSetup:
         protocol,
         params,
         workspace,
-        table,
-        [table.desired(k) for k in range(len(table))],
+        desired,
         np.asarray(start, dtype=float),
         plant_params,
     )
@@ -471,82 +518,119 @@ class FrameDropper:
     its simulated time stamp over the period (every node stamps its frames so).
     """
 
-    def __init__(self, rate: float, seed: int, period_s: float, exempt: set[int]) -> None:
+    def __init__(
+        self, rate: float, seed: int, period_s: float, exempt: set[int], *, horizon: int = 64
+    ) -> None:
         self.rate = rate
         self.period_s = period_s
         self.exempt = frozenset(exempt)
         self._rng = random.Random(seed)
         self._decided: dict[tuple[int, int], bool] = {}
         self.dropped: Counter[int] = Counter()
+        # decisions older than ``horizon`` cycles are forgotten (bounded memory): no receiver
+        # sees a frame that late (the caller adds the longest delay a fault plan holds one)
+        self.horizon = horizon
+        self._pruned_at = 0
 
     def drops(self, msg: can.Message) -> bool:
         fid = msg.arbitration_id
         if fid in self.exempt:
             return False
-        key = (round(msg.timestamp / self.period_s), fid)
+        cycle = round(msg.timestamp / self.period_s)
+        key = (cycle, fid)
         lost = self._decided.get(key)
         if lost is None:
             lost = self._decided[key] = self._rng.random() < self.rate
             if lost:
                 self.dropped[fid] += 1
+            if cycle - self._pruned_at > self.horizon:
+                self._prune(cycle - self.horizon)
         return lost
+
+    def _prune(self, oldest: int) -> None:
+        self._decided = {k: v for k, v in self._decided.items() if k[0] >= oldest}
+        self._pruned_at = oldest + self.horizon
 
 
 class RunLogger:
     """What the demo's figures and Table 2 read, collected from the participants' hooks: the
     plant's pose at every SYNC (``on_truth``, emulator side) and, per trajectory step, each
-    leg's force, coupling, adaptive gains and estimates (``on_command``, controller side)."""
+    leg's force, coupling, adaptive gains and estimates (``on_command``, controller side).
 
-    def __init__(self, setup: RunSetup) -> None:
+    Bounded (:mod:`hil.runlog`): a run of more than ``max_rows`` trajectory steps keeps every
+    ``every``-th cycle only (cycles that are multiples of ``every``, on both sides, so a row's
+    pose and force are of the same cycle); the arrays are sized for at most ``max_rows`` rows."""
+
+    def __init__(self, setup: RunSetup, max_rows: int = RUNLOG_MAX_ROWS) -> None:
         self.setup = setup
         n = setup.cycles
-        self.truth: list[np.ndarray] = []  # pose at every SYNC (handshake and stop included)
-        self.force = np.zeros((n, 6))
-        self.coupling = np.ones((n, 6))
-        self.gains = {k: np.zeros((n, 6)) for k in GAIN_KEYS}
-        self.estimates = np.full((n, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S)
+        self.every = every = log_every(n, max_rows)
+        rows = -(-n // every)
+        self.truth: list[np.ndarray] = []  # pose at every kept SYNC (handshake, stop included)
+        self.force = np.zeros((rows, 6))
+        self.coupling = np.ones((rows, 6))
+        self.gains = {k: np.zeros((rows, 6)) for k in GAIN_KEYS}
+        self.estimates = np.full((rows, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S)
+
+    def keeps(self, cycle: int) -> bool:
+        """Whether the log keeps SYNC cycle ``cycle``."""
+        return cycle % self.every == 0
 
     def on_truth(self, cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
+        every = self.every
+        if cycle % every:
+            return
+        index = cycle // every
         truth = self.truth
-        while len(truth) <= cycle:
+        while len(truth) <= index:
             truth.append(p)
 
-    def on_command(self, cycle: int, leg: int, f: float, unit: LegUnit) -> None:
-        if cycle < len(self.force):
-            self.force[cycle, leg - 1] = f
+    def on_command(self, cycle: int, step: int, leg: int, f: float, unit: LegUnit) -> None:
+        every = self.every
+        if every == 1:
+            row = step
+        elif cycle % every:
+            return
+        else:  # the kept cycles from the activation (cycle - step) on, one row each
+            row = cycle // every + (cycle - step) // -every  # cycle/every - ceil(active/every)
+        if row < len(self.force):
+            self.force[row, leg - 1] = f
             state = unit.state()
-            self.coupling[cycle, leg - 1] = state.get("c", 1.0)
+            self.coupling[row, leg - 1] = state.get("c", 1.0)
             for key in GAIN_KEYS:
                 if key in state:
-                    self.gains[key][cycle, leg - 1] = state[key]
+                    self.gains[key][row, leg - 1] = state[key]
             if ESTIMATE_KEYS[0] in state:
-                self.estimates[cycle, leg - 1] = [state[key] for key in ESTIMATE_KEYS]
+                self.estimates[row, leg - 1] = [state[key] for key in ESTIMATE_KEYS]
 
     def build(
         self, active: int | None, plant_params: PlatformParams
     ) -> tuple[RunLog, dict[str, float] | None]:
         """The run's log from the activation cycle on, and (A-S) the replicas' spread."""
         setup = self.setup
-        table, workspace = setup.table, setup.workspace
+        window, workspace = setup.desired, setup.workspace
         n = setup.cycles
         truth = self.truth
-        steps = 0 if active is None else max(0, min(n, len(truth) - active))
-        first = 0 if active is None else active
-        pose = np.array(truth[first : first + steps]).reshape(-1, 6)
-        n_log = steps
-        table_times = table.times_s[:n_log]
+        every = self.every
+        first = 0 if active is None else -(active // -every)  # index of the first kept cycle
+        offset = 0 if active is None else first * every - active  # its trajectory step
+        n_log = 0 if active is None else max(0, min(-((offset - n) // every), len(truth) - first))
+        steps = offset + every * np.arange(n_log)
+        pose = np.array(truth[first : first + n_log]).reshape(-1, 6)
+        table_times = window.times(steps)
         kinematics = Kinematics(plant_params.base_joints_m, plant_params.top_joints_m)
         q = np.array([kinematics.inverse(p) for p in pose]).reshape(-1, 6)
-        pose_desired = np.array([workspace.sample(float(t))[0] for t in table_times]).reshape(-1, 6)
+        pose_desired = workspace.sample_many(table_times)[0]
         log = RunLog(
             table_times.copy(),
             pose,
             pose_desired,
             q,
-            np.array(table.q_m)[:n_log],
+            window.evaluate(steps)[0],
             self.force[:n_log],
             self.coupling[:n_log],
             gains={k: v[:n_log] for k, v in self.gains.items() if np.any(v)},
+            every_cycles=every,
         )
         estimates = self.estimates[:n_log]
         replica_spread = None
@@ -588,7 +672,7 @@ def run_lockstep(
     driven = make_driven_plant(setup, cfg)
     plant = driven.plant
 
-    logger = RunLogger(setup)
+    logger = RunLogger(setup, cfg.log_max_rows)
 
     def on_truth(cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
         logger.on_truth(cycle, t_s, p, f_applied)
@@ -620,7 +704,13 @@ def run_lockstep(
         if faults is not None:
             emulator.bus = faults.wrap(emulator.bus)  # shutdown closes the wrapped bus too
             buses[-1] = emulator.bus
-        tap = RecorderTap(cfg.bus.open(fd=profile.fd), protocol, recorder, cfg.bus.interface)
+        tap = RecorderTap(
+            cfg.bus.open(fd=profile.fd),
+            protocol,
+            recorder,
+            cfg.bus.interface,
+            keep=cfg.log_max_rows,
+        )
         buses.append(tap.bus)
         foreign = cfg.bus.open(fd=profile.fd) if injector is not None else None
         if foreign is not None:
@@ -671,7 +761,15 @@ def run_lockstep(
             raise HilError(f"start-up: no answer to NMT start from {controller.missing_nodes()}")
         if cfg.frame_loss > 0:  # cyclic operation only: the start-up handshake is not lossy
             sync_ids = {protocol.message(name).frame_id for name in (SYNC, SYNC_FD)}
-            dropper = FrameDropper(cfg.frame_loss, cfg.frame_loss_seed, setup.period_s, sync_ids)
+            delays = [getattr(f, "delay_periods", 0) for f in (faults.faults if faults else ())]
+            longest_delay = max(delays, default=0)
+            dropper = FrameDropper(
+                cfg.frame_loss,
+                cfg.frame_loss_seed,
+                setup.period_s,
+                sync_ids,
+                horizon=64 + longest_delay,
+            )
         killed_at = cfg.kill_controller_at_cycle
         k = 0
         while not controller.finished and k < controller.max_cycles:
@@ -715,6 +813,7 @@ def run_lockstep(
             "monitor_counts": dict(controller.monitor.counts),
             "emcy_received": controller.emcy_received[:200],
             "emcy_sent": [list(e) for e in emulator.emcy_sent[:200]],
+            "emcy_sent_total": emulator.emcy_sent.total,
             "drive_states": [s.name for s in emulator.drive_states()],
             "controller_killed_at": killed_at,
             "faults": None if faults is None else faults.counters(),
@@ -731,7 +830,7 @@ def run_lockstep(
             "controller_decoder_rejections": {
                 r.value: c for r, c in controller.decoder.rejections.items()
             },
-            "emulator_rejections": len(emulator.rejected),
+            "emulator_rejections": emulator.rejected.total,
             "emulator_rejections_other": dict(emulator.rejections_other),
             "controller_accepted": controller.decoder.accepted,
             "emulator_accepted": emulator.decoder.accepted,
@@ -739,6 +838,9 @@ def run_lockstep(
             "ports": {leg: vars(p.stats) for leg, p in controller.ports.items()},
             "drive_saturations": driven.drives.saturated_count.tolist(),
             "lost_frames_controller": controller.decoder.lost_frames,
+            "log_every_cycles": logger.every,
+            "frames_not_kept": tap.not_kept,
+            "desired_trajectory": setup.desired.stats(),
         }
         if dropper is not None:
             stats["frames_dropped"] = sum(dropper.dropped.values())
@@ -752,7 +854,7 @@ def run_lockstep(
             }
         if replica_spread is not None:
             stats["estimate_replica_spread_rel"] = replica_spread  # relative, max over params
-        return RunResult(cfg, profile, log, tap.frames, stats)
+        return RunResult(cfg, profile, log, tap.frames, stats, tap.digests())
     finally:
         for bus in buses:
             bus.shutdown()

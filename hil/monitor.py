@@ -39,6 +39,7 @@ from collections.abc import Mapping, Set
 from dataclasses import dataclass
 from typing import Any
 
+from hil.bounded_log import BoundedLog
 from hil.schema import Field, validate
 
 REACTIONS = ("warn", "safe_stop", "quick_stop")
@@ -156,7 +157,7 @@ class Monitor:
         margin = c["stroke"]["margin_m"]
         self.stroke_m = (stroke_m[0] + margin, stroke_m[1] - margin)
         self.force_limit_n = force_limit_n
-        self.trips: list[Trip] = []
+        self.trips: BoundedLog[Trip] = BoundedLog()  # the first and the last (warnings repeat)
         self.counts: Counter[str] = Counter()
         self._missing = dict.fromkeys(legs, 0)
         self._saturated = dict.fromkeys(legs, 0)

@@ -205,9 +205,9 @@ def serve_emulator(
     stats.cycles = node.cycle + 1
     stats.extra |= {
         "missing_commands": dict(node.missing_commands),
-        "rejected": len(node.rejected),
+        "rejected": node.rejected.total,
         "rejections": {r.value: c for r, c in node.decoder.rejections.items()},
-        "encode_errors": len(node.encode_errors),
+        "encode_errors": node.encode_errors.total,
         "final_pose": driven.plant.pose.tolist(),
         "drive_states": [s.name for s in node.drive_states()],
         "emcy_sent": [list(e) for e in node.emcy_sent],

@@ -229,13 +229,56 @@ def wait_until(deadline: float) -> None:
         time.sleep(left)
 
 
+class MinuteWindows:
+    """A per-cycle figure of the first minute of a run and of its last minute, in fixed size:
+    one histogram for the first minute, and a ring of ``parts`` histograms of a
+    ``minute_s / parts`` slice each, the oldest replaced as the run goes on (so "the last
+    minute" is the last ``parts - 1`` slices and the current one: 50-60 s with the defaults).
+    What a soak run compares (hil/realtime.py statistics, ``make bench-soak``)."""
+
+    def __init__(self, period_s: float, minute_s: float = 60.0, parts: int = 6) -> None:
+        self.parts = parts
+        self.part_cycles = max(1, round(minute_s / parts / period_s))
+        self.first_cycles = self.part_cycles * parts
+        self.first = Histogram()
+        self._ring = [Histogram() for _ in range(parts)]
+        self._n = 0
+
+    def add(self, value_us: float) -> None:
+        n = self._n
+        self._n = n + 1
+        if n < self.first_cycles:
+            self.first.add(value_us)
+        part, at = divmod(n, self.part_cycles)
+        slot = part % self.parts
+        if at == 0 and part >= self.parts:
+            self._ring[slot] = Histogram()  # a new slice replaces the oldest
+        self._ring[slot].add(value_us)
+
+    def last(self) -> Histogram:
+        """The last minute's histogram (the ring's slices merged)."""
+        merged = Histogram()
+        for part in self._ring:
+            merged.merge(part)
+        return merged
+
+    def summary(self) -> dict[str, Any]:
+        first, last = self.first.summary(), self.last().summary()
+        change = {
+            key: (last[key] / first[key] - 1.0) if first["n"] and first[key] else math.nan
+            for key in ("p50", "p99")
+        }
+        return {"first_minute": first, "last_minute": last, "change": change}
+
+
 class CycleStats:
     """What both masters count per cycle, in fixed-size histograms (microseconds)."""
 
-    def __init__(self) -> None:
+    def __init__(self, period_s: float = 0.001) -> None:
         self.lateness = Histogram()  # SYNC time minus its deadline (or the kernel's stamp)
         self.interval = Histogram()  # |SYNC interval - period|
         self.compute = Histogram()  # time spent handling frames in a cycle
+        self.compute_minutes = MinuteWindows(period_s)  # the same, first vs last minute
         self.cycle_span = Histogram()  # SYNC to the cycle's completion (all commands out)
         self.overruns = 0
         self.skipped = 0
@@ -262,6 +305,7 @@ class CycleStats:
             "sync_lateness_us": self.lateness.summary(),
             "interval_jitter_us": self.interval.summary(),
             "compute_us": self.compute.summary(),
+            "compute_minutes_us": self.compute_minutes.summary(),
             "cycle_span_us": self.cycle_span.summary(),
             "overruns": self.overruns,
             "cycles_skipped": self.skipped,
@@ -279,6 +323,7 @@ class CycleStats:
             },
             "policy": policy,
             "gc": gc_control.summary(),
+            "desired_trajectory": node.desired_rows.stats(),
         }
         if probe is not None:
             stats["latency"] = probe.summary()
@@ -296,7 +341,7 @@ def realtime_master(
     gc_control: GcControl | None = None,
 ) -> dict[str, Any]:
     """Fixed-rate loop with absolute deadlines; returns the run's realtime statistics."""
-    c = CycleStats()
+    c = CycleStats(period_s)
     # drift: least squares of SYNC time over cycle number, in running sums
     s_n = 0
     s_k = s_t = s_kk = s_kt = 0.0
@@ -366,9 +411,11 @@ def realtime_master(
                     node.handle(msg)
                 busy += perf() - t
             c.compute.add(busy * 1e6)
+            c.compute_minutes.add(busy * 1e6)
             slack_until = next_deadline - SLACK_MARGIN_S
             if recorder is not None:
                 recorder.drain(slack_until)
+            node.in_slack(slack_until)  # the trajectory's next block, ahead
             gcc.in_slack(k, slack_until)
             k += 1
     finally:
@@ -431,7 +478,7 @@ def kernel_sync_master(
     sync_id = node.sync_frame_id
     decoder = protocol.decoder()
     unwrapper = CycleUnwrapper()
-    c = CycleStats()  # lateness: handling time minus the SYNC's kernel time stamp
+    c = CycleStats(period_s)  # lateness: handling time minus the SYNC's kernel time stamp
     rejected = 0
     prev: tuple[int, float] | None = None
     first: tuple[int, float] | None = None
@@ -466,6 +513,7 @@ def kernel_sync_master(
                     c.cycle_span.add((monotonic() - began) * 1e6)
                     if recorder is not None:
                         recorder.drain(math.inf)
+                    node.in_slack(began + period_s - SLACK_MARGIN_S)
                     gcc.in_slack(k, began + period_s - SLACK_MARGIN_S)
                 continue
             heard = now
@@ -484,6 +532,7 @@ def kernel_sync_master(
                     node.on_deadline()
                     busy += perf() - t
                 c.compute.add(busy * 1e6)
+                c.compute_minutes.add(busy * 1e6)
             k = sync.cycle
             if k >= n:
                 break

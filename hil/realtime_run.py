@@ -75,12 +75,15 @@ def run_realtime(
     bus = cfg.bus
     if bus.channel is None:  # both participants on one fresh virtual channel
         bus = BusConfig(bus.interface, f"stewart-hil-rt-{uuid.uuid4().hex[:12]}")
-    logger = RunLogger(setup)
-    truth_at: list[tuple[float, np.ndarray]] = []  # (wall time, pose) for the recording
+    logger = RunLogger(setup, cfg.log_max_rows)
+    # (wall time, pose) for the recording: the SYNCs the run log keeps (every one unless the
+    # run is longer than the log's limit, hil.runlog), written at the end
+    truth_at: list[tuple[float, np.ndarray]] = []
 
     def on_truth(cycle: int, t_s: float, pose: np.ndarray, force: np.ndarray) -> None:
-        logger.on_truth(cycle, t_s, pose, force)
-        truth_at.append((time.time(), pose))
+        if logger.keeps(cycle):
+            logger.on_truth(cycle, t_s, pose, force)
+            truth_at.append((time.time(), pose))
 
     def write_truth(recorder: McapRecorder) -> None:
         for stamp, pose in truth_at:
@@ -148,6 +151,7 @@ def _result(
         "cycles": len(log.t_s),
         "sync_cycles": controller.cycles,
         "trajectory_cycles": setup.cycles,
+        "log_every_cycles": logger.every,
         "active_cycle": active,
         "phase": controller.extra.get("phase"),
         "lifecycle": controller.extra.get("lifecycle"),
@@ -173,10 +177,17 @@ EMULATOR_PLACES = ("process", "thread")
 
 
 def _emulator_child(
-    sock: Any, channel: str, cfg: LoopConfig, opts: RealtimeOptions, out: Any, timeout_s: float
+    sock: Any,
+    channel: str,
+    cfg: LoopConfig,
+    opts: RealtimeOptions,
+    out: Any,
+    timeout_s: float,
+    every: int = 1,
 ) -> None:
     """The emulator's child process: serve the drives on the socket pair, then send back the
-    statistics and the plant's pose at every SYNC (with its wall time)."""
+    statistics and the plant's pose at every ``every``-th SYNC (the run log's, with its wall
+    time)."""
     import signal
 
     from hil.pair_bus import register
@@ -186,7 +197,8 @@ def _emulator_child(
     truth: list[tuple[int, float, float, list[float]]] = []
 
     def on_truth(cycle: int, t_s: float, pose: np.ndarray, force: np.ndarray) -> None:
-        truth.append((cycle, t_s, time.time(), pose.tolist()))
+        if cycle % every == 0:
+            truth.append((cycle, t_s, time.time(), pose.tolist()))
 
     try:
         stats = serve_emulator(
@@ -211,7 +223,7 @@ def _run_with_child(
     from hil.pair_bus import register, socket_pair
 
     setup = prepare(cfg)
-    logger = RunLogger(setup)
+    logger = RunLogger(setup, cfg.log_max_rows)
     channel = f"stewart-hil-pair-{uuid.uuid4().hex[:12]}"
     ours, theirs = socket_pair()
     register(channel, ours)
@@ -221,7 +233,7 @@ def _run_with_child(
     child_opts = replace(opts, cpus=None, rt_priority=None)  # inherited; warm-up its own
     child = ctx.Process(
         target=_emulator_child,
-        args=(theirs, channel, cfg, child_opts, result_out, timeout_s),
+        args=(theirs, channel, cfg, child_opts, result_out, timeout_s, logger.every),
         name="emulator",
     )
     child.start()

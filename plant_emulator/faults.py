@@ -90,6 +90,7 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.bounded_log import BoundedLog
 from hil.errors import ConfigError, EncodeError
 from hil.protocol.cia402 import EmcyCode
 from hil.protocol.codec import Protocol
@@ -111,8 +112,9 @@ DRIVE_FAULT_CODES: dict[str, EmcyCode] = {
 EMULATOR_SENDER_PREFIX = "DRIVE_"
 """DBC nodes the emulator plays (DRIVE_1..6): a ``tx`` fault must name a message they send,
 an ``rx`` fault one they do not."""
-LOG_LIMIT = 100_000
-"""Entries kept in :attr:`FaultPlan.log`; later ones are only counted (``log_dropped``)."""
+LOG_LIMIT = 1000
+"""Entries kept at each end of :attr:`FaultPlan.log` (the first and the last; those between
+are only counted, ``log_dropped``; ``counts`` has every action per fault)."""
 
 
 # --- the faults ---------------------------------------------------------------------------
@@ -438,8 +440,7 @@ class FaultPlan:
         self.period_s = float(period_s)
         self.protocol = protocol
         self.legs: tuple[int, ...] = protocol.legs
-        self.log: list[tuple[int, str]] = []
-        self.log_dropped = 0
+        self.log: BoundedLog[tuple[int, str]] = BoundedLog(LOG_LIMIT, LOG_LIMIT)
         self.counts: list[int] = [0] * len(self.faults)
         self._rng = random.Random(seed)
         self._bus_faults: dict[str, dict[int, list[BusFault]]] = {d: {} for d in DIRECTIONS}
@@ -484,6 +485,11 @@ class FaultPlan:
         return cls(faults, seed=top["seed"], period_s=period_s, protocol=protocol)
 
     # --- reporting -------------------------------------------------------------------------
+    @property
+    def log_dropped(self) -> int:
+        """Log entries counted but not kept (between the first and the last ``LOG_LIMIT``)."""
+        return self.log.dropped
+
     def describe(self) -> list[str]:
         """One line per fault: ``fault[i] <kind>: <what it does>``."""
         return [f"fault[{f.index}] {f.kind}: {f.describe()}" for f in self.faults]
@@ -495,10 +501,7 @@ class FaultPlan:
     def _record(self, fault: Fault | None, cycle: int, text: str) -> None:
         if fault is not None:
             self.counts[fault.index] += 1
-        if len(self.log) < LOG_LIMIT:
-            self.log.append((cycle, text if fault is None else f"fault[{fault.index}] {text}"))
-        else:
-            self.log_dropped += 1
+        self.log.append((cycle, text if fault is None else f"fault[{fault.index}] {text}"))
 
     def _name(self, frame_id: int) -> str:
         layout = self.protocol.by_id(frame_id)

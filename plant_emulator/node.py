@@ -64,6 +64,7 @@ from collections.abc import Callable
 import can
 import numpy as np
 
+from hil.bounded_log import BoundedLog
 from hil.errors import EncodeError
 from hil.protocol.cia402 import EmcyCode, EmcyReason, ErrorRegister, State, statusword
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
@@ -185,11 +186,11 @@ class EmulatorNode:
             for i in range(n):
                 driven.constraints.engage(i, float(lengths[i]))
         self.missing_commands: Counter[int] = Counter()
-        self.rejected: list[str] = []
+        self.rejected: BoundedLog[str] = BoundedLog()  # details; ``rejected.total`` counts
         self.rejections_other: Counter[str] = Counter()
         self.frames_sent = 0
-        self.encode_errors: list[str] = []
-        self.emcy_sent: list[tuple[int, int, int]] = []  # (period, leg, error code)
+        self.encode_errors: BoundedLog[str] = BoundedLog()
+        self.emcy_sent: BoundedLog[tuple[int, int, int]] = BoundedLog()  # (period, leg, code)
 
     # --- read-only state -----------------------------------------------------------------
     def drive_states(self) -> tuple[State, ...]:
@@ -227,8 +228,7 @@ class EmulatorNode:
             return
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
-            if len(self.rejected) < 1000:
-                self.rejected.append(str(result))
+            self.rejected.append(str(result))
             return
         values = result.values
         if frame_id == self._sync_id:
@@ -243,8 +243,7 @@ class EmulatorNode:
     def _on_nmt(self, msg: can.Message) -> None:
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
-            if len(self.rejected) < 1000:
-                self.rejected.append(str(result))
+            self.rejected.append(str(result))
             return
         command = result.values["command"]
         if result.values["node_id"] not in (0, *self.legs):
