@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record bench-realtime clean
+.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record bench-realtime bench-soak clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -46,6 +46,10 @@ bench-realtime: $(STAMP)
 
 bench-plant: $(STAMP)
 	$(BIN)/python -m benchmarks.plant_bench
+
+# memory and per-cycle cost over a long run; BENCH_ARGS, e.g. --minutes 3 or --realtime
+bench-soak: $(STAMP)
+	$(BIN)/python -m benchmarks.soak_bench $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) out

@@ -7,12 +7,15 @@ vectorised, bit-identical to one ``sample`` per step, so the frames on the wire 
 as with a whole-run table) and keeps only the last ``KEEP_BLOCKS`` blocks. Step k is the time
 ``start_s + k * period_s``, exactly as :meth:`hil.trajectory.JointTrajectory.tabulate` has it.
 
-A block costs about 0.4 ms for 128 steps (the ``Desired`` rows of six legs included), which a
-cycle of a 1 kHz loop cannot absorb on top of its own work: the realtime masters call
-:meth:`ControllerNode.in_slack <hil.controller_node.ControllerNode.in_slack>` once the cycle's
-commands are out, which computes the next block ahead when the slack left allows it; a block
-not ready when its first step comes is computed then (lock-step, a follower process, a loop
-without slack), counted in :attr:`JointWindow.on_demand`.
+A block of 128 steps costs about 0.3 ms of numpy (the values) and 0.15 ms for the six legs'
+:class:`Desired` columns, which a cycle of a 1 kHz loop cannot absorb on top of its own work.
+So the realtime masters call :meth:`ControllerNode.in_slack
+<hil.controller_node.ControllerNode.in_slack>` once the cycle's commands are out, which
+builds the next block ahead in pieces that fit the slack left (the values in one piece, then
+the columns ``BUILD_ROWS`` steps at a time, each piece only if its last measured cost fits);
+there are ``block_steps`` cycles to do it in. A block not complete when its first step comes
+is completed then (lock-step, a follower process, a loop without slack), counted in
+:attr:`JointWindow.on_demand`.
 
 The stroke check of the whole run happens at start (:meth:`JointWindow.check_stroke`) without
 keeping anything: every trajectory holds its last pose from ``settled_s`` on, so the check
@@ -35,29 +38,35 @@ from hil.controllers.base import Desired
 from hil.trajectory import FloatArray, JointTrajectory, Sample, check_stroke
 
 BLOCK_STEPS = 128
-"""Trajectory steps computed at once (about 0.4 ms)."""
+"""Trajectory steps computed at once (about 0.45 ms in all)."""
 KEEP_BLOCKS = 3
 """Blocks kept: the current one, the one computed ahead, one behind (a stop reads back)."""
 CHECK_STEPS = 4096
 """Steps per chunk of the start-up stroke check (numpy only, nothing kept)."""
+BUILD_ROWS = 32
+"""Steps of the six legs' :class:`Desired` columns built per piece of slack work."""
 
 
 class Block:
-    """Rows ``start .. start + len(rows) - 1``: per step one :class:`Desired` per leg."""
+    """Steps ``start .. start + len(self) - 1``: one column of :class:`Desired` per leg."""
 
-    __slots__ = ("_columns", "rows", "start")
+    __slots__ = ("columns", "start")
 
-    def __init__(self, start: int, rows: tuple[tuple[Desired, ...], ...]) -> None:
+    def __init__(self, start: int, columns: tuple[tuple[Desired, ...], ...]) -> None:
         self.start = start
-        self.rows = rows
-        self._columns: dict[int, tuple[Desired, ...]] = {}
+        self.columns = columns
+
+    def __len__(self) -> int:
+        return len(self.columns[0]) if self.columns else 0
 
     def column(self, leg: int) -> tuple[Desired, ...]:
-        """Leg ``leg``'s (1-based) rows of the block (built once)."""
-        col = self._columns.get(leg)
-        if col is None:
-            col = self._columns[leg] = tuple(row[leg - 1] for row in self.rows)
-        return col
+        """Leg ``leg``'s (1-based) values of the block."""
+        return self.columns[leg - 1]
+
+    def row(self, step: int) -> tuple[Desired, ...]:
+        """Step ``step``'s value for every leg."""
+        i = step - self.start
+        return tuple(col[i] for col in self.columns)
 
 
 class DesiredRows(ABC):
@@ -74,16 +83,15 @@ class DesiredRows(ABC):
 
     def row(self, step: int) -> tuple[Desired, ...]:
         """Step ``step``'s row (one :class:`Desired` per leg)."""
-        blk = self.block(step)
-        return blk.rows[step - blk.start]
+        return self.block(step).row(step)
 
     def column(self, leg: int) -> LegColumn:
         """Leg ``leg``'s desired values by step (what a leg unit's port holds)."""
         return LegColumn(self, leg)
 
     def prefetch(self, step: int, until: float = math.inf) -> bool:
-        """Compute ahead the block after ``step``'s, if ``time.monotonic()`` plus its cost
-        stays before ``until``; True if a block was computed."""
+        """Slack work: compute ahead (part of) the block after ``step``'s, as far as
+        ``time.monotonic()`` stays before ``until``; True if something was computed."""
         return False
 
     def stats(self) -> dict[str, float | int]:
@@ -95,18 +103,53 @@ class TabledRows(DesiredRows):
     """Rows already in memory, as one block (tests, benches, short experiments)."""
 
     def __init__(self, rows: Sequence[Sequence[Desired]]) -> None:
-        self._block = Block(0, tuple(tuple(row) for row in rows))
+        legs = len(rows[0]) if len(rows) else 0
+        self._block = Block(0, tuple(tuple(row[i] for row in rows) for i in range(legs)))
+        self._steps = len(rows)
 
     def __len__(self) -> int:
-        return len(self._block.rows)
+        return self._steps
 
     def block(self, step: int) -> Block:
         return self._block
 
 
+class _Building:
+    """A block under construction in slack: its values as floats per leg, and the
+    :class:`Desired` columns built so far (``done`` steps of each)."""
+
+    __slots__ = ("columns", "done", "index", "start", "values")
+
+    def __init__(self, index: int, start: int, values: list[tuple[list[float], ...]]) -> None:
+        self.index = index
+        self.start = start
+        self.values = values  # per leg: (q, q_dot, q_ddot) lists
+        self.columns: list[list[Desired]] = [[] for _ in values]
+        self.done = 0
+
+    @property
+    def size(self) -> int:
+        return len(self.values[0][0]) if self.values else 0
+
+    def build(self, rows: int) -> None:
+        """``rows`` more steps of every leg's column."""
+        a, b = self.done, min(self.done + rows, self.size)
+        for col, (q, q_dot, q_ddot) in zip(self.columns, self.values, strict=True):
+            col.extend(map(_new_desired, zip(q[a:b], q_dot[a:b], q_ddot[a:b], strict=True)))
+        self.done = b
+
+    def finish(self) -> Block:
+        self.build(self.size)
+        return Block(self.start, tuple(tuple(col) for col in self.columns))
+
+
+def _new_desired(values: tuple[float, float, float]) -> Desired:
+    return tuple.__new__(Desired, values)
+
+
 class JointWindow(DesiredRows):
     """``steps`` trajectory steps of ``joint`` at ``period_s``, computed ``block_steps`` at a
-    time; at most ``KEEP_BLOCKS`` blocks in memory."""
+    time; at most ``KEEP_BLOCKS`` blocks in memory (and one under construction)."""
 
     def __init__(
         self,
@@ -124,12 +167,19 @@ class JointWindow(DesiredRows):
         self.steps = int(steps)
         self.block_steps = int(block_steps)
         self._blocks: dict[int, Block] = {}  # block index -> block (insertion order: age)
-        self.computed = 0  # blocks computed
-        self.on_demand = 0  # of which when their first step was needed (not ahead)
-        self.cost_s = 0.0  # the last block's computation time
+        self._building: _Building | None = None
+        self.computed = 0  # blocks completed
+        self.on_demand = 0  # of which (partly) when their first step was needed, not ahead
+        self.evaluate_s = 0.0  # the last block's numpy part (the values), s
+        self.chunk_s = 0.0  # the last chunk of BUILD_ROWS steps of Desired columns, s
 
     def __len__(self) -> int:
         return self.steps
+
+    @property
+    def blocks_kept(self) -> int:
+        """Complete blocks in memory (at most ``KEEP_BLOCKS``)."""
+        return len(self._blocks)
 
     def times(self, steps: Sequence[int] | np.ndarray) -> FloatArray:
         """The times of trajectory steps (s): ``start_s + period_s * k``."""
@@ -154,7 +204,10 @@ class JointWindow(DesiredRows):
         index = step // self.block_steps
         blk = self._blocks.get(index)
         if blk is None:
-            blk = self._compute(index)
+            building = self._building
+            if building is None or building.index != index:
+                building = self._start(index)
+            blk = self._finish(building)
             self.on_demand += 1
         return blk
 
@@ -162,26 +215,43 @@ class JointWindow(DesiredRows):
         index = step // self.block_steps + 1
         if index * self.block_steps >= self.steps or index in self._blocks:
             return False
-        if time.monotonic() + self.cost_s >= until:
-            return False
-        self._compute(index)
-        return True
+        monotonic = time.monotonic
+        building = self._building
+        if building is None or building.index != index:
+            if monotonic() + self.evaluate_s >= until:
+                return False
+            self._start(index)
+            return True
+        worked = False
+        while monotonic() + self.chunk_s < until:
+            t = time.perf_counter()
+            building.build(BUILD_ROWS)
+            self.chunk_s = time.perf_counter() - t
+            worked = True
+            if building.done >= building.size:
+                self._finish(building)
+                break
+        return worked
 
-    def _compute(self, index: int) -> Block:
+    def _start(self, index: int) -> _Building:
+        """The numpy part of block ``index``: its values, as floats per leg."""
         t = time.perf_counter()
         first = index * self.block_steps
         steps = np.arange(first, min(first + self.block_steps, self.steps))
         q, q_dot, q_ddot = self.evaluate(steps)
-        rows = tuple(
-            tuple(Desired(*leg) for leg in zip(qk, qdk, qddk, strict=True))
-            for qk, qdk, qddk in zip(q.tolist(), q_dot.tolist(), q_ddot.tolist(), strict=True)
-        )
-        blk = Block(first, rows)
-        self._blocks[index] = blk
+        values = list(zip(q.T.tolist(), q_dot.T.tolist(), q_ddot.T.tolist(), strict=True))
+        self._building = _Building(index, first, values)  # type: ignore[arg-type]
+        self.evaluate_s = time.perf_counter() - t
+        return self._building
+
+    def _finish(self, building: _Building) -> Block:
+        blk = building.finish()
+        self._blocks[building.index] = blk
         while len(self._blocks) > KEEP_BLOCKS:
             del self._blocks[next(iter(self._blocks))]  # the oldest computed
+        if self._building is building:
+            self._building = None
         self.computed += 1
-        self.cost_s = time.perf_counter() - t
         return blk
 
     def stats(self) -> dict[str, float | int]:
@@ -190,7 +260,8 @@ class JointWindow(DesiredRows):
             "block_steps": self.block_steps,
             "blocks_computed": self.computed,
             "blocks_on_demand": self.on_demand,
-            "last_block_ms": round(self.cost_s * 1e3, 3),
+            "last_evaluate_us": round(self.evaluate_s * 1e6, 1),
+            "last_chunk_us": round(self.chunk_s * 1e6, 1),
         }
 
 

@@ -547,6 +547,11 @@ class FrameDropper:
                 self._prune(cycle - self.horizon)
         return lost
 
+    @property
+    def decisions_kept(self) -> int:
+        """Frames whose decision is still held (at most about ``horizon`` cycles' worth)."""
+        return len(self._decided)
+
     def _prune(self, oldest: int) -> None:
         self._decided = {k: v for k, v in self._decided.items() if k[0] >= oldest}
         self._pruned_at = oldest + self.horizon

@@ -383,6 +383,7 @@ def _run_controller_loop(
             "lifecycle": node.transitions(),
             "monitor_trips": [str(trip) for trip in node.monitor.trips[:200]],
             "active_cycle": node.lifecycle.active_cycle,
+            "desired_trajectory": node.desired_rows.stats(),
             "transmit": bus.stats(),
         }
     )

@@ -166,8 +166,12 @@ def test_realtime_master_statistics_are_consistent() -> None:
         assert stats.cycles > cycles
     else:  # overruns on a loaded machine: skipped SYNCs trip a check (counter jumps, missing
         # feedback, overruns) or the drives' SYNC watchdog: stopped with the reason logged
+        # (or during the end-of-run stop: then the trip follows "; then")
         stop = next(t for t in life if t["to"] == "stopping")
-        assert stop["reason"].split(":")[0] in MONITOR_CHECKS, stop
+        trip = stop["reason"]
+        if trip == "end of run":
+            trip = life[-1]["reason"].split("; then ", 1)[1]
+        assert trip.split(":")[0] in MONITOR_CHECKS, life
     assert rt["policy"].startswith("skip")
     assert set(rt["legs"]) == {1, 2, 3, 4, 5, 6}
     assert stats.extra["transmit"]["policy"] == "drop"

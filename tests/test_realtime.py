@@ -26,7 +26,13 @@ from hil.errors import ConfigError
 from hil.lockstep import BusConfig, LoopConfig, run_lockstep
 from hil.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.protocol.codec import Protocol
-from hil.realtime import GcControl, RealtimeOptions, parse_cpu_list, prepare_process
+from hil.realtime import (
+    GcControl,
+    MinuteWindows,
+    RealtimeOptions,
+    parse_cpu_list,
+    prepare_process,
+)
 from hil.record import FrameRecorder, McapRecorder
 from hil.record_process import ProcessFrameRecorder, RecordingProcess
 from hil.replay import read_log
@@ -37,6 +43,25 @@ MONITOR_CHECKS = set(MONITOR_SCHEMA)
 
 
 # --- Histogram -------------------------------------------------------------------------------
+def test_minute_windows_keep_the_first_and_the_last_minute_in_fixed_size() -> None:
+    """100 Hz for 5 minutes, the value the minute it was added: the first minute holds the
+    first 6000 values, the last minute the last 5-6 slices of 1000 (the current one partly
+    filled); the change of p50 between them is what a soak run reports."""
+    windows = MinuteWindows(period_s=0.01)
+    assert windows.part_cycles == 1000 and windows.first_cycles == 6000
+    for k in range(30_500):
+        windows.add(10.0 + 10.0 * (k // 6000))  # 10 us in minute 0, 20 in minute 1, ...
+    first, last = windows.first, windows.last()
+    assert first.count == 6000 and first.max == first.min == 10.0
+    assert last.count == 5000 + 500  # slices 25..29 and 500 of slice 30
+    assert last.min == 50.0 and last.max == 60.0  # minutes 4 (cycles 24000..) and 5
+    summary = windows.summary()
+    assert summary["first_minute"]["p50"] == 10.0 and summary["last_minute"]["p50"] == 55.0
+    assert summary["change"]["p50"] == pytest.approx(4.5)
+    empty = MinuteWindows(0.001).summary()
+    assert empty["first_minute"]["n"] == 0 and math.isnan(empty["change"]["p99"])
+
+
 def test_histogram_quantiles_agree_with_sorting_to_one_bin() -> None:
     rng = random.Random(7)
     values = [rng.expovariate(1 / 300.0) for _ in range(20_000)]
@@ -324,6 +349,12 @@ def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_pat
     assert lat["n"] + rt["latency"]["cycles_without_command"] == rt["cycles_run"]
     assert lat["p50"] <= lat["p99"] <= lat["max"] + 5.0
     assert stats["emulator_realtime"]["compute_per_sync_us"]["n"] >= 1
+    minutes = rt["compute_minutes_us"]  # a run shorter than a minute: both are all of it
+    assert minutes["first_minute"]["n"] == minutes["last_minute"]["n"] == rt["compute_us"]["n"]
+    blocks = rt["desired_trajectory"]
+    assert blocks["steps"] == stats["trajectory_cycles"] and blocks["block_steps"] == 128
+    assert 0 <= blocks["blocks_on_demand"] <= blocks["blocks_computed"]
+    assert blocks["blocks_computed"] <= -(-stats["trajectory_cycles"] // 128)
     log = read_log(out / "run.mcap")
     assert len(log.frames) == stats["recording"]["frames_recorded"]
     assert stats["recording"]["frames_recorded"] >= 13 * rt["cycles_run"] * 0.5
@@ -564,6 +595,9 @@ def test_the_kernel_sync_master_starts_each_cycle_on_the_sync_it_hears(
     assert life[-1]["to"] in ("inactive", "fault")
     if life[-1]["to"] == "inactive":
         assert life[-2]["reason"] == "end of run"
-    else:
+    else:  # a trip, while active or during the end-of-run stop (a loaded machine)
         stop = next(x for x in life if x["to"] == "stopping")
-        assert stop["reason"].split(":")[0] in MONITOR_CHECKS, stop
+        trip = stop["reason"]
+        if trip == "end of run":
+            trip = life[-1]["reason"].split("; then ", 1)[1]
+        assert trip.split(":")[0] in MONITOR_CHECKS, life

@@ -13,6 +13,7 @@ from hil.trajectory import (
     PiecewiseLinearTrajectory,
     SampledTrajectory,
     TrajectoryError,
+    WorkspaceTrajectory,
     load_csv_trajectory,
     paper_trajectory,
 )
@@ -248,3 +249,135 @@ def test_hold_and_time_checks() -> None:
         HoldTrajectory([0.0, 0.0, 2.0])
     single = PiecewiseLinearTrajectory([0.0], [pose])
     np.testing.assert_array_equal(single.sample(1.0)[0], pose)
+
+
+# --- many times at once: bit for bit what one sample per time gives -------------------------------
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=float).view(np.uint64)
+
+
+def _assert_same_bits(got: np.ndarray, want: np.ndarray, what: str) -> None:
+    assert got.shape == want.shape, what
+    differ = np.argwhere(_bits(got) != _bits(want))
+    assert differ.size == 0, f"{what}: first differing element {differ[0].tolist()}"
+
+
+class _Wavy(PiecewiseLinearTrajectory):
+    """A subclass with its own _sample: sample_many falls back to one sample per time."""
+
+    def _sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p, v, a = super()._sample(t_s)
+        return p + 0.01 * np.sin(7.0 * t_s), v + 0.07 * np.cos(7.0 * t_s), a
+
+    _sample_many = WorkspaceTrajectory._sample_many  # the default: a loop over _sample
+
+
+def _six_dof_knots() -> tuple[list[float], list[list[float]]]:
+    times = [0.0, 0.3, 0.7, 1.2, 1.5]
+    poses = [
+        [0.1, 0.1, 2.9, 0.0, 0.0, 0.0],
+        [0.15, 0.08, 3.0, 0.03, -0.02, 0.01],
+        [0.05, 0.14, 2.95, -0.02, 0.03, -0.04],
+        [0.12, 0.1, 3.05, 0.01, 0.0, 0.05],
+        [0.1, 0.1, 2.9, 0.0, 0.0, 0.0],
+    ]
+    return times, poses
+
+
+def _trajectories(tmp_path: Path) -> dict[str, object]:
+    times, poses = _six_dof_knots()
+    rng = np.random.default_rng(5)
+    t_rows = np.linspace(0.0, 1.4, 29)
+    rows = np.column_stack(
+        [0.1 + 0.03 * np.sin(3 * t_rows), 0.1 + 0.02 * t_rows, 2.9 + 0.1 * np.cos(2 * t_rows)]
+        + [0.02 * np.sin((k + 1) * t_rows) for k in range(3)]
+    )
+    csv = tmp_path / "smooth.csv"
+    csv.write_text(
+        "t,X,Y,Z,alpha,beta,gamma\n"
+        + "".join(
+            ",".join(repr(float(x)) for x in (t, *r)) + "\n"
+            for t, r in zip(t_rows, rows, strict=True)
+        )
+    )
+    return {
+        "paper": paper_trajectory(),
+        "paper parabolic blend": paper_trajectory(blend_s=0.05),
+        "six-dof smoothstep": PiecewiseLinearTrajectory(
+            times, poses, blend_s=0.2, blend_shape="smoothstep"
+        ),
+        "six-dof parabolic": PiecewiseLinearTrajectory(times, poses, blend_s=0.3),
+        "sampled rows": SampledTrajectory(
+            t_rows, rows, rng.normal(0, 0.1, rows.shape), rng.normal(0, 1.0, rows.shape)
+        ),
+        "csv finite differences": load_csv_trajectory(csv, derivatives="finite_difference"),
+        "one row": SampledTrajectory([0.2], [rows[0]], [rows[0] * 0], [rows[0] * 0]),
+        "hold": HoldTrajectory(rows[3]),
+        "single knot": PiecewiseLinearTrajectory([0.0], [poses[1]]),
+        "subclass (loop)": _Wavy(times, poses, blend_s=0.1),
+    }
+
+
+def _grid(traj: object) -> np.ndarray:
+    """Every 1 kHz and 250 Hz step past the hold, the knots, times a hair either side."""
+    start = traj.start_s  # type: ignore[attr-defined]
+    end = traj.settled_s  # type: ignore[attr-defined]
+    steps = start + 0.001 * np.arange(round((end - start) / 0.001) + 300)
+    coarse = start + 0.004 * np.arange(round((end - start) / 0.004) + 10)
+    knots = np.array([start, end, *(getattr(traj, "_t", []))])
+    near = np.concatenate([knots + d for d in (-2e-9, -1e-9, -5e-10, 0.0, 5e-10, 1e-9, 2e-9)])
+    return np.concatenate([steps, coarse, near[near >= start - 1e-9]])
+
+
+def test_sample_many_is_sample_bit_for_bit(tmp_path: Path, kin: Kinematics) -> None:
+    """Row k of sample_many / evaluate equals sample(t_k) in every bit, for every kind of
+    trajectory, at corners, in blend windows, at the hold: what keeps the lock-step frames
+    identical now that a run evaluates its trajectory in blocks."""
+    for name, traj in _trajectories(tmp_path).items():
+        times = _grid(traj)
+        many = traj.sample_many(times)  # type: ignore[attr-defined]
+        one = [traj.sample(float(t)) for t in times]  # type: ignore[attr-defined]
+        for i, what in enumerate(("P", "P_dot", "P_ddot")):
+            _assert_same_bits(many[i], np.array([s[i] for s in one]), f"{name}: {what}")
+        joint = JointTrajectory(traj, kin)  # type: ignore[arg-type]
+        q_many = joint.evaluate(times[::7])
+        q_one = [joint.sample(float(t)) for t in times[::7]]
+        for i, what in enumerate(("q", "q_dot", "q_ddot")):
+            _assert_same_bits(q_many[i], np.array([s[i] for s in q_one]), f"{name}: {what}")
+
+
+def test_leg_rates_many_is_leg_rates_bit_for_bit(kin: Kinematics) -> None:
+    rng = np.random.default_rng(11)
+    n = 3000
+    poses = np.column_stack(
+        [rng.uniform(-0.3, 0.3, (n, 2)), rng.uniform(2.6, 3.2, n), rng.uniform(-0.4, 0.4, (n, 3))]
+    )
+    rates, accels = rng.normal(0, 0.4, (n, 6)), rng.normal(0, 3.0, (n, 6))
+    for size in (1, 2, 5, 128, n):  # the stacked BLAS calls do not depend on the batch size
+        many = kin.leg_rates_many(poses[:size], rates[:size], accels[:size])
+        one = [kin.leg_rates(poses[k], rates[k], accels[k]) for k in range(size)]
+        for i, what in enumerate(("length", "rate", "acceleration")):
+            _assert_same_bits(many[i], np.array([s[i] for s in one]), f"{size}: {what}")
+
+
+def test_sample_many_refuses_what_sample_refuses() -> None:
+    traj = paper_trajectory()
+    with pytest.raises(TrajectoryError, match="before the trajectory's start"):
+        traj.sample_many([0.0, 0.5, -0.1])
+    with pytest.raises(TrajectoryError, match="finite"):
+        traj.sample_many([0.0, float("nan")])
+    empty = traj.sample_many([])
+    assert [a.shape for a in empty] == [(0, 6)] * 3
+    # within TIME_EPS_S before the start counts as the start, as sample() has it
+    _assert_same_bits(traj.sample_many([-5e-10])[0], traj.sample(-5e-10)[0][None], "clamped")
+
+
+def test_settled_is_where_the_hold_begins() -> None:
+    assert paper_trajectory().settled_s == 5.0
+    assert paper_trajectory(blend_s=0.05).settled_s == pytest.approx(5.025)
+    traj = paper_trajectory(blend_s=0.05)
+    after = traj.sample_many(traj.settled_s + np.array([0.0, 0.1, 100.0, 3600.0]))
+    for rows in after:  # one sample from then on
+        assert np.all(rows == rows[0])
+    before = traj.sample(traj.settled_s - 0.002)
+    assert not np.array_equal(before[1], after[1][0])  # still moving just before

@@ -1,0 +1,383 @@
+"""Soak benchmark: memory and per-cycle cost over a long run. Prints figures, asserts nothing.
+
+Run: ``make bench-soak`` (``python -m benchmarks.soak_bench``). Options:
+
+* ``--minutes N`` (default 10): how long the run lasts, in wall-clock minutes;
+* ``--realtime``: a wall-clock run instead of lock-step, at ``--rate-hz`` (default 500, the
+  highest rate this machine's demo holds, README "Wall-clock time");
+* ``--controller NAME`` (default fafs): the law (fafs holds the paper's trajectory at 1 kHz and
+  500 Hz; at 250 Hz only pid does, lock-step included);
+* ``--rt-priority N``: realtime, SCHED_FIFO where the OS permits it;
+* ``--sample-s S`` (default 10): the sampling period.
+
+**Lock-step** (default): what ``hil run`` + ``hil emulate`` are, in one process as the issue
+measured it: :func:`hil.processes.run_controller` (the SYNC master and the six leg units, fafs,
+the default FD profile at 1 kHz) and :func:`hil.processes.serve_emulator` in a thread, on a
+fresh python-can virtual channel, with the paper's trajectory held after 5 s for as long as the
+run lasts (the duration is set from a short calibration run so that the run takes about
+``--minutes``). **Realtime**: the same pair in wall-clock time (``--realtime`` of both: the
+master's fixed-rate loop and the drives' own clock, with the default process levers), for
+``--minutes`` of trajectory.
+
+Every ``--sample-s`` seconds a sampler thread prints: the process's resident memory (RSS, from
+``/proc/self/statm``; no tracemalloc, which would slow the run several times); the cycles run
+in the slice; the CPU time per cycle of the process (both participants);
+in lock-step the wall time per cycle (SYNC to SYNC of the trajectory, from the controller's
+per-command hook) p50/p99/max; the garbage collector's pauses in the slice (``gc.callbacks``,
+every collection, automatic or the realtime loop's in slack): count and max. At the end: the
+RSS slope in MB per hour (least squares over the samples, also without the first minute), the
+first-minute against the last-minute per-cycle cost (lock-step: wall per cycle; realtime: the
+controller's compute per cycle from the loop's own statistics, ``compute_minutes_us``) and
+GC pauses, and the run's verdict (its end phase, trips, deadline misses).
+
+The bench keeps a fixed amount of its own: one histogram for the first minute, a ring of
+the last minute's slices, one line per sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import os
+import resource
+import sys
+import threading
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass, replace
+from typing import Any
+
+from hil.controllers.base import LegUnit
+from hil.lockstep import BusConfig, LoopConfig, prepare
+from hil.processes import ProcessStats, run_controller, serve_emulator
+from hil.realtime import RealtimeOptions, prepare_process, realtime_summary, warm_up
+from hil.rt_stats import Histogram
+
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+MINUTE_S = 60.0
+
+
+def rss_mb() -> float:
+    """Resident set size of this process (MB)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * _PAGE / 1e6
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+class CycleClock:
+    """The controller's per-command hook: counts the trajectory's cycles and, in lock-step,
+    the wall time from one cycle's last command to the next one's (a cycle's whole cost: the
+    SYNC, the drives, the plant, the six units' law and frames)."""
+
+    def __init__(self) -> None:
+        self.cycles = 0
+        self.slice = self.histogram()
+        self._last: float | None = None
+
+    @staticmethod
+    def histogram() -> Histogram:
+        return Histogram(bin_us=5.0, max_us=20_000.0)
+
+    def __call__(self, cycle: int, step: int, leg: int, force_n: float, unit: LegUnit) -> None:
+        if leg != 6:
+            return
+        now = time.perf_counter()
+        if self._last is not None:
+            self.slice.add((now - self._last) * 1e6)
+        self._last = now
+        self.cycles += 1
+
+    def take(self) -> Histogram:
+        """The slice's histogram, and a fresh one for the next slice."""
+        got, self.slice = self.slice, self.histogram()
+        return got
+
+
+class GcPauses:
+    """Every collection's pause (``gc.callbacks``), per slice."""
+
+    def __init__(self) -> None:
+        self.slice = self.histogram()
+        self._started = 0.0
+
+    @staticmethod
+    def histogram() -> Histogram:
+        return Histogram(bin_us=5.0, max_us=20_000.0)
+
+    def __call__(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._started = time.perf_counter()
+        else:
+            self.slice.add((time.perf_counter() - self._started) * 1e6)
+
+    def take(self) -> Histogram:
+        got, self.slice = self.slice, self.histogram()
+        return got
+
+
+@dataclass
+class Sample:
+    t_s: float
+    rss_mb: float
+    cycles: int
+    cpu_us_per_cycle: float
+    wall: dict[str, float]
+    gc: dict[str, float]
+
+
+class Sampler(threading.Thread):
+    """Every ``period_s``: RSS, cycles, CPU per cycle, the slice's histograms, printed. Keeps
+    (time, RSS) per sample, the first minute's histograms and a ring of the last minute's
+    slices, allocated in full at the start (so that the bench's own memory does not grow in
+    the first minute either)."""
+
+    def __init__(self, clock: CycleClock, pauses: GcPauses, period_s: float) -> None:
+        super().__init__(name="soak-sampler", daemon=True)
+        self.clock, self.pauses, self.period_s = clock, pauses, period_s
+        self.points: list[tuple[float, float]] = []  # (t_s, RSS MB)
+        self.first = {"wall": CycleClock.histogram(), "gc": GcPauses.histogram()}
+        ring = max(1, round(MINUTE_S / period_s))
+        self.last: deque[dict[str, Histogram]] = deque(
+            ({"wall": CycleClock.histogram(), "gc": GcPauses.histogram()} for _ in range(ring)),
+            maxlen=ring,
+        )
+        self.cpu_first: list[float] = [0.0, 0.0]  # CPU s, cycles of the first minute
+        self.cpu_last: deque[tuple[float, int]] = deque([(0.0, 0)] * ring, maxlen=ring)
+        self._halt = threading.Event()
+        self.t0 = time.monotonic()
+
+    def run(self) -> None:
+        cycles, cpu = self.clock.cycles, cpu_s()
+        while not self._halt.wait(self.period_s):
+            cycles, cpu = self.sample(cycles, cpu)
+
+    def sample(self, cycles0: int, cpu0: float) -> tuple[int, float]:
+        cycles, cpu = self.clock.cycles, cpu_s()
+        wall, pauses = self.clock.take(), self.pauses.take()
+        t = time.monotonic() - self.t0
+        n = cycles - cycles0
+        s = Sample(
+            t,
+            rss_mb(),
+            n,
+            (cpu - cpu0) / n * 1e6 if n else math.nan,
+            wall.summary(),
+            pauses.summary(),
+        )
+        self.points.append((s.t_s, s.rss_mb))
+        if t <= MINUTE_S + 1e-6:
+            self.first["wall"].merge(wall)
+            self.first["gc"].merge(pauses)
+            self.cpu_first[0] += cpu - cpu0
+            self.cpu_first[1] += n
+        self.last.append({"wall": wall, "gc": pauses})
+        self.cpu_last.append((cpu - cpu0, n))
+        print(_line(s), flush=True)
+        return cycles, cpu
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join()
+
+
+def _line(s: Sample) -> str:
+    w, g = s.wall, s.gc
+    wall = (
+        f"wall/cycle p50/p99/max {w['p50']:5.0f}/{w['p99']:5.0f}/{w['max']:6.0f} us"
+        if w["n"]
+        else "wall/cycle -"
+    )
+    pauses = f"GC {g['n']:4d} pauses, max {g['max']:6.0f} us" if g["n"] else "GC    0 pauses"
+    return (
+        f"t {s.t_s:6.0f} s  RSS {s.rss_mb:7.1f} MB  {s.cycles:6d} cycles  "
+        f"CPU {s.cpu_us_per_cycle:6.0f} us/cycle  {wall}  {pauses}"
+    )
+
+
+def slope_mb_per_hour(points: list[tuple[float, float]], after_s: float = 0.0) -> float:
+    """Least-squares slope of RSS over time, MB per hour (samples after ``after_s``)."""
+    pts = [(t, rss) for t, rss in points if t > after_s]
+    if len(pts) < 2:
+        return math.nan
+    n = len(pts)
+    mt = sum(t for t, _ in pts) / n
+    mr = sum(r for _, r in pts) / n
+    den = sum((t - mt) ** 2 for t, _ in pts)
+    return sum((t - mt) * (r - mr) for t, r in pts) / den * 3600.0 if den else math.nan
+
+
+def _pair(
+    cfg: LoopConfig, hook: CycleClock, realtime: bool, rt_priority: int | None = None
+) -> tuple[ProcessStats, Any]:
+    """Controller (SYNC master, six legs) here, the emulator in a thread, on one channel."""
+    cfg = replace(cfg, bus=BusConfig("virtual", f"soak-{uuid.uuid4().hex[:12]}"))
+    opts = RealtimeOptions(rt_priority=rt_priority)
+    inner = opts
+    if realtime:
+        prepare_process(opts, lambda line: print(line, file=sys.stderr))
+        warm_up(cfg)
+        inner = replace(opts, warm_up=False, rt_priority=None)  # applied to the process
+    emulator: list[Any] = []
+
+    def emulate() -> None:
+        try:
+            emulator.append(serve_emulator(cfg, realtime=realtime, options=inner, timeout_s=20.0))
+        except BaseException as exc:  # reported by the caller
+            emulator.append(exc)
+
+    thread = threading.Thread(target=emulate, name="emulator", daemon=True)
+    thread.start()
+    try:
+        ctl = run_controller(
+            cfg, realtime=realtime, options=inner, on_command=hook, timeout_s=20.0, say=print
+        )
+    finally:
+        thread.join(30.0)
+    return ctl, emulator[0] if emulator else None
+
+
+class _Stopwatch(CycleClock):
+    """The calibration's hook: the wall time of the trajectory's cycles only (no start-up)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.first: float | None = None
+        self.last = 0.0
+
+    def __call__(self, cycle: int, step: int, leg: int, force_n: float, unit: LegUnit) -> None:
+        super().__call__(cycle, step, leg, force_n, unit)
+        if leg == 6:
+            self.last = time.perf_counter()
+            if self.first is None:
+                self.first = self.last
+
+
+def _calibrate(controller: str) -> float:
+    """Wall seconds per lock-step cycle of the pair (a 4 s run after a short warm one)."""
+    _pair(LoopConfig(controller=controller, duration_s=0.3), CycleClock(), False)
+    watch = _Stopwatch()
+    _pair(LoopConfig(controller=controller, duration_s=4.0), watch, False)
+    if watch.first is None or watch.cycles < 2:
+        return 0.001
+    return (watch.last - watch.first) / (watch.cycles - 1)
+
+
+def _pct(a: float, b: float) -> str:
+    return f"{100.0 * (b / a - 1.0):+.1f} %" if a and a == a and b == b else "-"
+
+
+def _compare(label: str, first: dict[str, float], last: dict[str, float]) -> str:
+    return (
+        f"{label}: first minute p50/p99 {first['p50']:.0f}/{first['p99']:.0f} us, last minute "
+        f"{last['p50']:.0f}/{last['p99']:.0f} us (p50 {_pct(first['p50'], last['p50'])}, "
+        f"p99 {_pct(first['p99'], last['p99'])})"
+    )
+
+
+def _merged(ring: deque[dict[str, Histogram]], key: str) -> Histogram:
+    out = CycleClock.histogram() if key == "wall" else GcPauses.histogram()
+    for part in ring:
+        out.merge(part[key])
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.soak_bench")
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--realtime", action="store_true")
+    parser.add_argument("--rate-hz", type=float, default=500.0)
+    parser.add_argument("--controller", default="fafs")
+    parser.add_argument("--rt-priority", type=int, default=None)
+    parser.add_argument("--sample-s", type=float, default=10.0)
+    args = parser.parse_args(argv)
+    wall_s = args.minutes * 60.0
+    if args.realtime:
+        cfg = LoopConfig(controller=args.controller, rate_hz=args.rate_hz, duration_s=wall_s)
+        what = f"realtime at {args.rate_hz:g} Hz for {args.minutes:g} min of trajectory"
+    else:
+        per_cycle = _calibrate(args.controller)
+        cycles = wall_s / per_cycle
+        cfg = LoopConfig(controller=args.controller, duration_s=cycles * 0.001)  # 1 kHz
+        what = (
+            f"lock-step, {per_cycle * 1e6:.0f} us of wall per cycle (calibrated): "
+            f"{cfg.duration_s:.0f} s of trajectory at 1 kHz for about {args.minutes:g} min"
+        )
+    print(
+        f"soak: {args.controller}, fd-1M-8M, run_controller + serve_emulator (thread), {what}",
+        flush=True,
+    )
+    t = time.perf_counter()
+    prepare(replace(cfg, duration_s=3600.0))
+    print(f"set-up (prepare) of a one-hour run: {(time.perf_counter() - t) * 1e3:.0f} ms")
+    gc.collect()
+    clock, pauses = CycleClock(), GcPauses()
+    gc.callbacks.append(pauses)
+    sampler = Sampler(clock, pauses, args.sample_s)
+    sampler.start()
+    t = time.perf_counter()
+    try:
+        ctl, emu = _pair(cfg, clock, args.realtime, args.rt_priority)
+    finally:
+        sampler.stop()
+        gc.callbacks.remove(pauses)
+    took = time.perf_counter() - t
+    points = sampler.points
+    print(f"\nran {took / 60:.1f} min, {ctl.cycles} SYNC cycles, {len(points)} samples")
+    if points:
+        print(
+            f"RSS {points[0][1]:.1f} MB at the first sample, {points[-1][1]:.1f} MB at "
+            f"the last; slope {slope_mb_per_hour(points):+.2f} MB/hour over all samples, "
+            f"{slope_mb_per_hour(points, MINUTE_S):+.2f} MB/hour after the first minute "
+            "(target < 5)"
+        )
+    last = {key: _merged(sampler.last, key) for key in ("wall", "gc")}
+    cpu_last = sum(c for c, _ in sampler.cpu_last), sum(n for _, n in sampler.cpu_last)
+    cpu_first = sampler.cpu_first
+    if cpu_first[1] and cpu_last[1]:
+        a, b = cpu_first[0] / cpu_first[1] * 1e6, cpu_last[0] / cpu_last[1] * 1e6
+        print(f"CPU per cycle (process): first minute {a:.0f} us, last {b:.0f} us ({_pct(a, b)})")
+    if not args.realtime:
+        print(_compare("wall per cycle", sampler.first["wall"].summary(), last["wall"].summary()))
+    g1, g2 = sampler.first["gc"].summary(), last["gc"].summary()
+    print(
+        f"GC pauses: first minute {g1['n']} (max {g1['max']:.0f} us, p99 {g1['p99']:.0f}), "
+        f"last minute {g2['n']} (max {g2['max']:.0f} us, p99 {g2['p99']:.0f})"
+    )
+    extra = ctl.extra
+    trips = extra.get("monitor_trips") or []
+    rate = args.rate_hz if args.realtime else 1000.0
+    print(
+        f"end: phase {extra.get('phase')} at SYNC cycle {ctl.cycles} "
+        f"(minute {ctl.cycles / rate / 60:.1f} of the run), {len(trips)} monitor trips"
+        + (f": {trips[0]}" if trips else "")
+    )
+    blocks = extra.get("desired_trajectory") or {}
+    if blocks:
+        print(
+            f"desired trajectory: {blocks['steps']} steps in blocks of {blocks['block_steps']}, "
+            f"{blocks['blocks_computed']} computed, {blocks['blocks_on_demand']} when needed "
+            f"(the others ahead, in slack); the last block's values "
+            f"{blocks['last_evaluate_us']:.0f} us, its Desired columns "
+            f"{blocks['last_chunk_us']:.0f} us per 32 steps"
+        )
+    rt = extra.get("realtime")
+    if rt is not None:
+        minutes = rt["compute_minutes_us"]
+        print(
+            _compare(
+                "controller compute per cycle", minutes["first_minute"], minutes["last_minute"]
+            )
+        )
+        print(realtime_summary(rt))
+    if isinstance(emu, BaseException):
+        print(f"emulator: {type(emu).__name__}: {emu}")
+
+
+if __name__ == "__main__":
+    main()
