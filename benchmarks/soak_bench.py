@@ -8,7 +8,10 @@ Run: ``make bench-soak`` (``python -m benchmarks.soak_bench``). Options:
 * ``--controller NAME`` (default fafs): the law (fafs holds the paper's trajectory at 1 kHz and
   500 Hz; at 250 Hz only pid does, lock-step included);
 * ``--rt-priority N``: realtime, SCHED_FIFO where the OS permits it;
-* ``--sample-s S`` (default 10): the sampling period.
+* ``--sample-s S`` (default 10): the sampling period;
+* ``--lengths 2,16,40``: instead, the issue's measurement: lock-step runs of these trajectory
+  lengths (s) one after the other in this process, the RSS after each (it uses nothing but
+  ``run_controller`` and ``serve_emulator``, so it runs on older commits too).
 
 **Lock-step** (default): what ``hil run`` + ``hil emulate`` are, in one process as the issue
 measured it: :func:`hil.processes.run_controller` (the SYNC master and the six leg units, fafs,
@@ -287,6 +290,24 @@ def _merged(ring: deque[dict[str, Histogram]], key: str) -> Histogram:
     return out
 
 
+def _lengths(lengths: list[float], controller: str) -> None:
+    """RSS after lock-step runs of the given trajectory lengths, one after the other."""
+    print(f"lock-step {controller}, run_controller + serve_emulator (thread), 1 kHz: RSS after")
+    for length in lengths:
+        t = time.perf_counter()
+        cfg = LoopConfig(controller=controller, duration_s=length)
+        cfg = replace(cfg, bus=BusConfig("virtual", f"soak-{uuid.uuid4().hex[:12]}"))
+        thread = threading.Thread(target=serve_emulator, args=(cfg,), daemon=True)
+        thread.start()
+        stats = run_controller(cfg)
+        thread.join(30.0)
+        print(
+            f"{length:6g} s of trajectory: {stats.cycles} SYNC cycles in "
+            f"{time.perf_counter() - t:.1f} s, RSS {rss_mb():.0f} MB",
+            flush=True,
+        )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.soak_bench")
     parser.add_argument("--minutes", type=float, default=10.0)
@@ -295,7 +316,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--controller", default="fafs")
     parser.add_argument("--rt-priority", type=int, default=None)
     parser.add_argument("--sample-s", type=float, default=10.0)
+    parser.add_argument("--lengths", default=None, help="e.g. 2,16,40 (s): RSS after each")
     args = parser.parse_args(argv)
+    if args.lengths:
+        _lengths([float(x) for x in args.lengths.split(",")], args.controller)
+        return
     wall_s = args.minutes * 60.0
     if args.realtime:
         cfg = LoopConfig(controller=args.controller, rate_hz=args.rate_hz, duration_s=wall_s)
