@@ -144,6 +144,7 @@ class Sampler(threading.Thread):
         super().__init__(name="soak-sampler", daemon=True)
         self.clock, self.pauses, self.period_s = clock, pauses, period_s
         self.points: list[tuple[float, float]] = []  # (t_s, RSS MB)
+        self.p50s: list[tuple[float, float]] = []  # (t_s, the slice's wall per cycle p50)
         self.first = {"wall": CycleClock.histogram(), "gc": GcPauses.histogram()}
         ring = max(1, round(MINUTE_S / period_s))
         self.last: deque[dict[str, Histogram]] = deque(
@@ -174,6 +175,8 @@ class Sampler(threading.Thread):
             pauses.summary(),
         )
         self.points.append((s.t_s, s.rss_mb))
+        if s.wall["n"]:
+            self.p50s.append((s.t_s, s.wall["p50"]))
         if t <= MINUTE_S + 1e-6:
             self.first["wall"].merge(wall)
             self.first["gc"].merge(pauses)
@@ -204,7 +207,8 @@ def _line(s: Sample) -> str:
 
 
 def slope_mb_per_hour(points: list[tuple[float, float]], after_s: float = 0.0) -> float:
-    """Least-squares slope of RSS over time, MB per hour (samples after ``after_s``)."""
+    """Least-squares slope of RSS (or any figure) over time, per hour (samples after
+    ``after_s``)."""
     pts = [(t, rss) for t, rss in points if t > after_s]
     if len(pts) < 2:
         return math.nan
@@ -262,10 +266,11 @@ class _Stopwatch(CycleClock):
 
 
 def _calibrate(controller: str) -> float:
-    """Wall seconds per lock-step cycle of the pair (a 4 s run after a short warm one)."""
+    """Wall seconds per lock-step cycle of the pair (a 10 s run after a short warm one); on
+    a shared machine the rate moves with the load, so the run takes *about* the minutes."""
     _pair(LoopConfig(controller=controller, duration_s=0.3), CycleClock(), False)
     watch = _Stopwatch()
-    _pair(LoopConfig(controller=controller, duration_s=4.0), watch, False)
+    _pair(LoopConfig(controller=controller, duration_s=10.0), watch, False)
     if watch.first is None or watch.cycles < 2:
         return 0.001
     return (watch.last - watch.first) / (watch.cycles - 1)
@@ -369,6 +374,18 @@ def main(argv: list[str] | None = None) -> None:
         print(f"CPU per cycle (process): first minute {a:.0f} us, last {b:.0f} us ({_pct(a, b)})")
     if not args.realtime:
         print(_compare("wall per cycle", sampler.first["wall"].summary(), last["wall"].summary()))
+        p50s = sampler.p50s
+        end = p50s[-1][0] if p50s else 0.0
+        early = [p for t, p in p50s if t <= MINUTE_S + 1e-6]
+        late = [p for t, p in p50s if t > end - MINUTE_S]
+        if early and late:
+            print(
+                f"wall per cycle, the best 10 s slice's p50 (the least loaded): first minute "
+                f"{min(early):.0f} us, last minute {min(late):.0f} us "
+                f"({_pct(min(early), min(late))}); trend of the slices' p50 "
+                f"{slope_mb_per_hour(p50s):+.0f} us/hour (range {min(p for _, p in p50s):.0f}-"
+                f"{max(p for _, p in p50s):.0f} us)"
+            )
     g1, g2 = sampler.first["gc"].summary(), last["gc"].summary()
     print(
         f"GC pauses: first minute {g1['n']} (max {g1['max']:.0f} us, p99 {g1['p99']:.0f}), "
@@ -386,10 +403,11 @@ def main(argv: list[str] | None = None) -> None:
     if blocks:
         print(
             f"desired trajectory: {blocks['steps']} steps in blocks of {blocks['block_steps']}, "
-            f"{blocks['blocks_computed']} computed, {blocks['blocks_on_demand']} when needed "
-            f"(the others ahead, in slack); the last block's values "
-            f"{blocks['last_evaluate_us']:.0f} us, its Desired columns "
-            f"{blocks['last_chunk_us']:.0f} us per 32 steps"
+            f"{blocks['blocks_computed']} computed: "
+            f"{blocks['blocks_computed'] - blocks['blocks_on_demand']} ahead in slack, "
+            f"{blocks['blocks_on_demand']} when needed; the last block's values "
+            f"{blocks['last_values_us']:.0f} us, its Desired columns "
+            f"{blocks['last_columns_us']:.0f} us"
         )
     rt = extra.get("realtime")
     if rt is not None:

@@ -118,7 +118,7 @@ class _Building:
     """A block under construction in slack: its values as floats per leg, and the
     :class:`Desired` columns built so far (``done`` steps of each)."""
 
-    __slots__ = ("columns", "done", "index", "start", "values")
+    __slots__ = ("columns", "done", "index", "spent_s", "start", "values")
 
     def __init__(self, index: int, start: int, values: list[tuple[list[float], ...]]) -> None:
         self.index = index
@@ -126,6 +126,7 @@ class _Building:
         self.values = values  # per leg: (q, q_dot, q_ddot) lists
         self.columns: list[list[Desired]] = [[] for _ in values]
         self.done = 0
+        self.spent_s = 0.0  # time spent building its columns so far
 
     @property
     def size(self) -> int:
@@ -171,7 +172,8 @@ class JointWindow(DesiredRows):
         self.computed = 0  # blocks completed
         self.on_demand = 0  # of which (partly) when their first step was needed, not ahead
         self.evaluate_s = 0.0  # the last block's numpy part (the values), s
-        self.chunk_s = 0.0  # the last chunk of BUILD_ROWS steps of Desired columns, s
+        self.chunk_s = 0.0  # the last piece of BUILD_ROWS steps of Desired columns built, s
+        self.columns_s = 0.0  # the last completed block's Desired columns in all, s
 
     def __len__(self) -> int:
         return self.steps
@@ -227,6 +229,7 @@ class JointWindow(DesiredRows):
             t = time.perf_counter()
             building.build(BUILD_ROWS)
             self.chunk_s = time.perf_counter() - t
+            building.spent_s += self.chunk_s
             worked = True
             if building.done >= building.size:
                 self._finish(building)
@@ -245,7 +248,9 @@ class JointWindow(DesiredRows):
         return self._building
 
     def _finish(self, building: _Building) -> Block:
+        t = time.perf_counter()
         blk = building.finish()
+        self.columns_s = building.spent_s + time.perf_counter() - t
         self._blocks[building.index] = blk
         while len(self._blocks) > KEEP_BLOCKS:
             del self._blocks[next(iter(self._blocks))]  # the oldest computed
@@ -260,8 +265,8 @@ class JointWindow(DesiredRows):
             "block_steps": self.block_steps,
             "blocks_computed": self.computed,
             "blocks_on_demand": self.on_demand,
-            "last_evaluate_us": round(self.evaluate_s * 1e6, 1),
-            "last_chunk_us": round(self.chunk_s * 1e6, 1),
+            "last_values_us": round(self.evaluate_s * 1e6, 1),
+            "last_columns_us": round(self.columns_s * 1e6, 1),
         }
 
 
