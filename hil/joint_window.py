@@ -81,9 +81,17 @@ class DesiredRows(ABC):
     def block(self, step: int) -> Block:
         """The block holding ``step`` (0 <= step < len())."""
 
+    _row: tuple[int, tuple[Desired, ...]] = (-1, ())  # the last row asked for
+
     def row(self, step: int) -> tuple[Desired, ...]:
-        """Step ``step``'s row (one :class:`Desired` per leg)."""
-        return self.block(step).row(step)
+        """Step ``step``'s row (one :class:`Desired` per leg; the last one is kept, as a
+        ``needs_all_feedback`` node asks for it once per unit and cycle)."""
+        last = self._row
+        if last[0] == step:
+            return last[1]
+        got = self.block(step).row(step)
+        self._row = (step, got)
+        return got
 
     def column(self, leg: int) -> LegColumn:
         """Leg ``leg``'s desired values by step (what a leg unit's port holds)."""
