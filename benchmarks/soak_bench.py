@@ -405,9 +405,10 @@ def main(argv: list[str] | None = None) -> None:
             f"desired trajectory: {blocks['steps']} steps in blocks of {blocks['block_steps']}, "
             f"{blocks['blocks_computed']} computed: "
             f"{blocks['blocks_computed'] - blocks['blocks_on_demand']} ahead in slack, "
-            f"{blocks['blocks_on_demand']} when needed; the last block's values "
-            f"{blocks['last_values_us']:.0f} us, its Desired columns "
-            f"{blocks['last_columns_us']:.0f} us"
+            f"{blocks['blocks_on_demand']} when needed; the last block "
+            f"{blocks['last_block_us']:.0f} us in all, its pieces "
+            + ", ".join(f"{k[5:-9]} {v:.0f}" for k, v in blocks.items() if k.endswith("_piece_us"))
+            + " us"
         )
     rt = extra.get("realtime")
     if rt is not None:

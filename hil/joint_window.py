@@ -7,14 +7,15 @@ vectorised, bit-identical to one ``sample`` per step, so the frames on the wire 
 as with a whole-run table) and keeps only the last ``KEEP_BLOCKS`` blocks. Step k is the time
 ``start_s + k * period_s``, exactly as :meth:`hil.trajectory.JointTrajectory.tabulate` has it.
 
-A block of 128 steps costs about 0.3 ms of numpy (the values) and 0.15 ms for the six legs'
-:class:`Desired` columns, which a cycle of a 1 kHz loop cannot absorb on top of its own work.
-So the realtime masters call :meth:`ControllerNode.in_slack
-<hil.controller_node.ControllerNode.in_slack>` once the cycle's commands are out, which
-builds the next block ahead in pieces that fit the slack left (the values in one piece, then
-the columns ``BUILD_ROWS`` steps at a time, each piece only if its last measured cost fits);
-there are ``block_steps`` cycles to do it in. A block not complete when its first step comes
-is completed then (lock-step, a follower process, a loop without slack), counted in
+A block of 128 steps costs about 0.45 ms in all (measured alone; more where another thread
+shares the GIL), which a cycle of a 1 kHz loop cannot absorb on top of its own work. So it is
+built in pieces of at most about 0.15 ms (the workspace samples; the leg kinematics 64 steps
+at a time; the values as floats; the six legs' :class:`Desired` columns 32 steps at a time),
+and the realtime masters call :meth:`ControllerNode.in_slack
+<hil.controller_node.ControllerNode.in_slack>` once the cycle's commands are out, which runs
+the next block's pieces as long as each one's last measured cost fits in the slack left;
+there are ``block_steps`` cycles to do it in. What is left of a block when its first step
+comes is built then (lock-step, a follower process, a loop without slack), counted in
 :attr:`JointWindow.on_demand`.
 
 The stroke check of the whole run happens at start (:meth:`JointWindow.check_stroke`) without
@@ -38,13 +39,15 @@ from hil.controllers.base import Desired
 from hil.trajectory import FloatArray, JointTrajectory, Sample, check_stroke
 
 BLOCK_STEPS = 128
-"""Trajectory steps computed at once (about 0.45 ms in all)."""
+"""Trajectory steps per block (about 0.45 ms in all, in pieces)."""
 KEEP_BLOCKS = 3
 """Blocks kept: the current one, the one computed ahead, one behind (a stop reads back)."""
 CHECK_STEPS = 4096
 """Steps per chunk of the start-up stroke check (numpy only, nothing kept)."""
 BUILD_ROWS = 32
 """Steps of the six legs' :class:`Desired` columns built per piece of slack work."""
+KINEMATICS_STEPS = 64
+"""Steps of the leg kinematics (``Kinematics.leg_rates_many``) per piece of slack work."""
 
 
 class Block:
@@ -122,43 +125,19 @@ class TabledRows(DesiredRows):
         return self._block
 
 
-class _Building:
-    """A block under construction in slack: its values as floats per leg, and the
-    :class:`Desired` columns built so far (``done`` steps of each)."""
-
-    __slots__ = ("columns", "done", "index", "spent_s", "start", "values")
-
-    def __init__(self, index: int, start: int, values: list[tuple[list[float], ...]]) -> None:
-        self.index = index
-        self.start = start
-        self.values = values  # per leg: (q, q_dot, q_ddot) lists
-        self.columns: list[list[Desired]] = [[] for _ in values]
-        self.done = 0
-        self.spent_s = 0.0  # time spent building its columns so far
-
-    @property
-    def size(self) -> int:
-        return len(self.values[0][0]) if self.values else 0
-
-    def build(self, rows: int) -> None:
-        """``rows`` more steps of every leg's column."""
-        a, b = self.done, min(self.done + rows, self.size)
-        for col, (q, q_dot, q_ddot) in zip(self.columns, self.values, strict=True):
-            col.extend(map(_new_desired, zip(q[a:b], q_dot[a:b], q_ddot[a:b], strict=True)))
-        self.done = b
-
-    def finish(self) -> Block:
-        self.build(self.size)
-        return Block(self.start, tuple(tuple(col) for col in self.columns))
-
-
 def _new_desired(values: tuple[float, float, float]) -> Desired:
     return tuple.__new__(Desired, values)
 
 
 class JointWindow(DesiredRows):
     """``steps`` trajectory steps of ``joint`` at ``period_s``, computed ``block_steps`` at a
-    time; at most ``KEEP_BLOCKS`` blocks in memory (and one under construction)."""
+    time; at most ``KEEP_BLOCKS`` blocks in memory (and one under construction).
+
+    A block is built in pieces (:meth:`_pieces`): the workspace samples of its steps, the leg
+    kinematics ``KINEMATICS_STEPS`` steps at a time, the values as floats per leg, the six
+    :class:`Desired` columns ``BUILD_ROWS`` steps at a time. :meth:`prefetch` runs a piece
+    only if its kind's last measured cost fits before ``until``; :meth:`block` runs what is
+    left of a block at once when one of its steps is needed."""
 
     def __init__(
         self,
@@ -176,12 +155,12 @@ class JointWindow(DesiredRows):
         self.steps = int(steps)
         self.block_steps = int(block_steps)
         self._blocks: dict[int, Block] = {}  # block index -> block (insertion order: age)
-        self._building: _Building | None = None
+        self._building: tuple[int, Iterator[str]] | None = None  # index, its pieces
+        self._next_piece = ""  # the kind of the building block's next piece
+        self.piece_s: dict[str, float] = {}  # the last cost of each kind of piece, s
+        self.block_s = 0.0  # the last completed block's pieces in all, s
         self.computed = 0  # blocks completed
-        self.on_demand = 0  # of which (partly) when their first step was needed, not ahead
-        self.evaluate_s = 0.0  # the last block's numpy part (the values), s
-        self.chunk_s = 0.0  # the last piece of BUILD_ROWS steps of Desired columns built, s
-        self.columns_s = 0.0  # the last completed block's Desired columns in all, s
+        self.on_demand = 0  # of which completed when one of their steps was needed
 
     def __len__(self) -> int:
         return self.steps
@@ -214,58 +193,75 @@ class JointWindow(DesiredRows):
         index = step // self.block_steps
         blk = self._blocks.get(index)
         if blk is None:
-            building = self._building
-            if building is None or building.index != index:
-                building = self._start(index)
-            blk = self._finish(building)
+            self._begin(index)
+            self._advance(math.inf)
             self.on_demand += 1
+            blk = self._blocks[index]
         return blk
 
     def prefetch(self, step: int, until: float = math.inf) -> bool:
         index = step // self.block_steps + 1
         if index * self.block_steps >= self.steps or index in self._blocks:
             return False
-        monotonic = time.monotonic
+        self._begin(index)
+        return self._advance(until)
+
+    def _begin(self, index: int) -> None:
+        """Block ``index`` is the one under construction (a half-built other one is dropped)."""
+        if self._building is None or self._building[0] != index:
+            pieces = self._pieces(index)
+            self._building = (index, pieces)
+            self._next_piece = next(pieces)
+            self.block_s = 0.0
+
+    def _advance(self, until: float) -> bool:
+        """Run the building block's pieces while each fits before ``until``."""
         building = self._building
-        if building is None or building.index != index:
-            if monotonic() + self.evaluate_s >= until:
-                return False
-            self._start(index)
-            return True
+        if building is None:
+            return False
+        pieces = building[1]
+        monotonic, perf = time.monotonic, time.perf_counter
         worked = False
-        while monotonic() + self.chunk_s < until:
-            t = time.perf_counter()
-            building.build(BUILD_ROWS)
-            self.chunk_s = time.perf_counter() - t
-            building.spent_s += self.chunk_s
+        while monotonic() + self.piece_s.get(self._next_piece, 0.0) < until:
+            t = perf()
+            kind = self._next_piece
+            done = False
+            try:
+                self._next_piece = next(pieces)
+            except StopIteration:
+                done = True
+            spent = perf() - t
+            self.piece_s[kind] = spent
+            self.block_s += spent
             worked = True
-            if building.done >= building.size:
-                self._finish(building)
+            if done:
+                self._building = None
                 break
         return worked
 
-    def _start(self, index: int) -> _Building:
-        """The numpy part of block ``index``: its values, as floats per leg."""
-        t = time.perf_counter()
+    def _pieces(self, index: int) -> Iterator[str]:
+        """Build block ``index``; before each piece, yield its kind."""
         first = index * self.block_steps
         steps = np.arange(first, min(first + self.block_steps, self.steps))
-        q, q_dot, q_ddot = self.evaluate(steps)
-        values = list(zip(q.T.tolist(), q_dot.T.tolist(), q_ddot.T.tolist(), strict=True))
-        self._building = _Building(index, first, values)  # type: ignore[arg-type]
-        self.evaluate_s = time.perf_counter() - t
-        return self._building
-
-    def _finish(self, building: _Building) -> Block:
-        t = time.perf_counter()
-        blk = building.finish()
-        self.columns_s = building.spent_s + time.perf_counter() - t
-        self._blocks[building.index] = blk
+        yield "samples"
+        pose, rate, accel = self.joint.workspace.sample_many(self.times(steps))
+        parts = []
+        for a in range(0, len(steps), KINEMATICS_STEPS):
+            yield "kinematics"
+            b = a + KINEMATICS_STEPS
+            parts.append(self.joint.kinematics.leg_rates_many(pose[a:b], rate[a:b], accel[a:b]))
+        yield "values"
+        q, q_dot, q_ddot = (np.concatenate([p[i] for p in parts]).T.tolist() for i in range(3))
+        columns: list[list[Desired]] = [[] for _ in q]
+        for a in range(0, len(steps), BUILD_ROWS):
+            yield "columns"
+            b = a + BUILD_ROWS
+            for col, ql, qdl, qddl in zip(columns, q, q_dot, q_ddot, strict=True):
+                col.extend(map(_new_desired, zip(ql[a:b], qdl[a:b], qddl[a:b], strict=True)))
+        self._blocks[index] = Block(first, tuple(tuple(col) for col in columns))
         while len(self._blocks) > KEEP_BLOCKS:
             del self._blocks[next(iter(self._blocks))]  # the oldest computed
-        if self._building is building:
-            self._building = None
         self.computed += 1
-        return blk
 
     def stats(self) -> dict[str, float | int]:
         return {
@@ -273,8 +269,8 @@ class JointWindow(DesiredRows):
             "block_steps": self.block_steps,
             "blocks_computed": self.computed,
             "blocks_on_demand": self.on_demand,
-            "last_values_us": round(self.evaluate_s * 1e6, 1),
-            "last_columns_us": round(self.columns_s * 1e6, 1),
+            "last_block_us": round(self.block_s * 1e6, 1),
+            **{f"last_{kind}_piece_us": round(t * 1e6, 1) for kind, t in self.piece_s.items()},
         }
 
 

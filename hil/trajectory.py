@@ -449,6 +449,10 @@ class JointTrajectory:
     def workspace(self) -> WorkspaceTrajectory:
         return self._workspace
 
+    @property
+    def kinematics(self) -> Kinematics:
+        return self._kinematics
+
     def sample(self, t_s: float) -> Sample:
         """``(q^d, q_dot^d, q_ddot^d)`` (6,) each, by ``Kinematics.leg_rates`` (about 0.1 ms)."""
         pose, rate, accel = self._workspace.sample(t_s)

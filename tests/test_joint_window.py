@@ -54,23 +54,26 @@ def test_window_rows_equal_the_whole_run_table(joint: JointTrajectory, block_ste
     assert window.computed == math.ceil(steps / block_steps) + 1
 
 
-def test_prefetch_builds_the_next_block_in_pieces(joint: JointTrajectory) -> None:
+def test_prefetch_builds_the_next_block_in_pieces_that_fit(joint: JointTrajectory) -> None:
+    """Slack work runs a piece only if its kind's last cost fits before ``until``; what is
+    left of a block is built when one of its steps is needed (counted)."""
     window = JointWindow(joint, 0.001, 1000, block_steps=100)
     column = window.column(1)
     assert column.at(0) is not None and window.on_demand == 1  # block 0, when needed
+    assert set(window.piece_s) == {"samples", "kinematics", "values", "columns"}
     assert not window.prefetch(0, until=time.monotonic() - 1.0)  # no slack left: nothing
-    assert window.prefetch(0)  # the values of block 1
-    assert window.blocks_kept == 1  # its columns not built yet
-    while window.prefetch(0):
-        pass
+    assert window.prefetch(0)  # all the slack needed: block 1 at once
     assert window.blocks_kept == 2 and window.on_demand == 1
-    assert column.at(150) == window.row(150)[0]
-    assert window.on_demand == 1  # block 1 was ready
-    assert window.prefetch(150)  # block 2: values only, then needed at once
-    assert column.at(200) is not None and window.on_demand == 2  # completed on demand
+    assert column.at(150) == window.row(150)[0] and window.on_demand == 1  # it was ready
+    window.piece_s["values"] = 1e9  # as if that piece cost more than any slack
+    assert window.prefetch(150, until=time.monotonic() + 10.0)  # samples, kinematics: done
+    assert window.blocks_kept == 2  # block 2 not complete: its values did not fit
+    assert window.column(2).at(250) == window.row(250)[1]
+    assert window.on_demand == 2 and window.blocks_kept == 3  # completed when needed
     assert not window.prefetch(999)  # nothing after the last block
     stats = window.stats()
     assert stats["blocks_computed"] == 3 and stats["blocks_on_demand"] == 2
+    assert stats["last_block_us"] > 0 and stats["last_columns_piece_us"] > 0
 
 
 def test_stroke_check_covers_the_run_up_to_the_hold(
