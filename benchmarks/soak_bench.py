@@ -74,12 +74,13 @@ def cpu_s() -> float:
 
 
 class CycleClock:
-    """The controller's per-command hook: counts the trajectory's cycles and, in lock-step,
-    the wall time from one cycle's last command to the next one's (a cycle's whole cost: the
-    SYNC, the drives, the plant, the six units' law and frames)."""
+    """The controller's per-command hook: counts the trajectory's cycles and, in lock-step
+    (``timed``), the wall time from one cycle's last command to the next one's (a cycle's
+    whole cost: the SYNC, the drives, the plant, the six units' law and frames)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, timed: bool = True) -> None:
         self.cycles = 0
+        self.timed = timed
         self.slice = self.histogram()
         self._last: float | None = None
 
@@ -90,11 +91,13 @@ class CycleClock:
     def __call__(self, cycle: int, step: int, leg: int, force_n: float, unit: LegUnit) -> None:
         if leg != 6:
             return
+        self.cycles += 1
+        if not self.timed:
+            return
         now = time.perf_counter()
         if self._last is not None:
             self.slice.add((now - self._last) * 1e6)
         self._last = now
-        self.cycles += 1
 
     def take(self) -> Histogram:
         """The slice's histogram, and a fresh one for the next slice."""
@@ -103,25 +106,51 @@ class CycleClock:
 
 
 class GcPauses:
-    """Every collection's pause (``gc.callbacks``), per slice."""
+    """Every collection's pause (``gc.callbacks``, in the thread that collects), in O(1) per
+    collection: a histogram of the first minute, a ring of six 10 s histograms (the last
+    minute, allocated at the start), the current slice's count and maximum."""
 
-    def __init__(self) -> None:
-        self.slice = self.histogram()
+    def __init__(self, slice_s: float = 10.0) -> None:
+        self.slice_s = slice_s
+        self.t0 = time.monotonic()
+        self.first = Histogram(bin_us=5.0, max_us=200_000.0)
+        parts = max(1, round(MINUTE_S / slice_s))
+        self._ring = [Histogram(bin_us=5.0, max_us=200_000.0) for _ in range(parts)]
+        self._epochs = [-1] * parts
+        self.n = 0
+        self.max_us = 0.0
         self._started = 0.0
 
-    @staticmethod
-    def histogram() -> Histogram:
-        return Histogram(bin_us=5.0, max_us=20_000.0)
-
     def __call__(self, phase: str, info: dict[str, Any]) -> None:
+        now = time.perf_counter()
         if phase == "start":
-            self._started = time.perf_counter()
-        else:
-            self.slice.add((time.perf_counter() - self._started) * 1e6)
+            self._started = now
+            return
+        pause = (now - self._started) * 1e6
+        t = time.monotonic() - self.t0
+        if t <= MINUTE_S:
+            self.first.add(pause)
+        epoch = int(t // self.slice_s)
+        slot = epoch % len(self._ring)
+        if self._epochs[slot] != epoch:  # a new slice replaces the oldest
+            self._ring[slot] = Histogram(bin_us=5.0, max_us=200_000.0)
+            self._epochs[slot] = epoch
+        self._ring[slot].add(pause)
+        self.n += 1
+        self.max_us = max(self.max_us, pause)
 
-    def take(self) -> Histogram:
-        got, self.slice = self.slice, self.histogram()
+    def take(self) -> tuple[int, float]:
+        """The slice's count and maximum pause (us), reset for the next slice."""
+        got = (self.n, self.max_us)
+        self.n, self.max_us = 0, 0.0
         return got
+
+    def last(self) -> Histogram:
+        """The last minute (the ring's slices, merged)."""
+        out = Histogram(bin_us=5.0, max_us=200_000.0)
+        for part in self._ring:
+            out.merge(part)
+        return out
 
 
 @dataclass
@@ -130,26 +159,26 @@ class Sample:
     rss_mb: float
     cycles: int
     cpu_us_per_cycle: float
-    wall: dict[str, float]
-    gc: dict[str, float]
+    wall: dict[str, float] | None
+    gc: tuple[int, float]
 
 
 class Sampler(threading.Thread):
-    """Every ``period_s``: RSS, cycles, CPU per cycle, the slice's histograms, printed. Keeps
-    (time, RSS) per sample, the first minute's histograms and a ring of the last minute's
-    slices, allocated in full at the start (so that the bench's own memory does not grow in
-    the first minute either)."""
+    """Every ``period_s``: RSS, cycles, CPU per cycle, GC pauses and (lock-step) the slice's
+    wall per cycle, printed. Keeps (time, RSS) per sample, the first minute's wall histogram
+    and a ring of the last minute's slices, allocated in full at the start (so that the
+    bench's own memory does not grow in the first minute either). In a realtime run it reads
+    counters only: any Python work of its own would hold the GIL against the loop."""
 
     def __init__(self, clock: CycleClock, pauses: GcPauses, period_s: float) -> None:
         super().__init__(name="soak-sampler", daemon=True)
         self.clock, self.pauses, self.period_s = clock, pauses, period_s
         self.points: list[tuple[float, float]] = []  # (t_s, RSS MB)
         self.p50s: list[tuple[float, float]] = []  # (t_s, the slice's wall per cycle p50)
-        self.first = {"wall": CycleClock.histogram(), "gc": GcPauses.histogram()}
+        self.first = CycleClock.histogram()
         ring = max(1, round(MINUTE_S / period_s))
-        self.last: deque[dict[str, Histogram]] = deque(
-            ({"wall": CycleClock.histogram(), "gc": GcPauses.histogram()} for _ in range(ring)),
-            maxlen=ring,
+        self.last: deque[Histogram] = deque(
+            (CycleClock.histogram() for _ in range(ring)), maxlen=ring
         )
         self.cpu_first: list[float] = [0.0, 0.0]  # CPU s, cycles of the first minute
         self.cpu_last: deque[tuple[float, int]] = deque([(0.0, 0)] * ring, maxlen=ring)
@@ -163,26 +192,24 @@ class Sampler(threading.Thread):
 
     def sample(self, cycles0: int, cpu0: float) -> tuple[int, float]:
         cycles, cpu = self.clock.cycles, cpu_s()
-        wall, pauses = self.clock.take(), self.pauses.take()
         t = time.monotonic() - self.t0
         n = cycles - cycles0
+        wall = None
+        if self.clock.timed:
+            hist = self.clock.take()
+            wall = hist.summary()
+            if wall["n"]:
+                self.p50s.append((t, wall["p50"]))
+            if t <= MINUTE_S + 1e-6:
+                self.first.merge(hist)
+            self.last.append(hist)
         s = Sample(
-            t,
-            rss_mb(),
-            n,
-            (cpu - cpu0) / n * 1e6 if n else math.nan,
-            wall.summary(),
-            pauses.summary(),
+            t, rss_mb(), n, (cpu - cpu0) / n * 1e6 if n else math.nan, wall, self.pauses.take()
         )
         self.points.append((s.t_s, s.rss_mb))
-        if s.wall["n"]:
-            self.p50s.append((s.t_s, s.wall["p50"]))
         if t <= MINUTE_S + 1e-6:
-            self.first["wall"].merge(wall)
-            self.first["gc"].merge(pauses)
             self.cpu_first[0] += cpu - cpu0
             self.cpu_first[1] += n
-        self.last.append({"wall": wall, "gc": pauses})
         self.cpu_last.append((cpu - cpu0, n))
         print(_line(s), flush=True)
         return cycles, cpu
@@ -193,16 +220,19 @@ class Sampler(threading.Thread):
 
 
 def _line(s: Sample) -> str:
-    w, g = s.wall, s.gc
-    wall = (
-        f"wall/cycle p50/p99/max {w['p50']:5.0f}/{w['p99']:5.0f}/{w['max']:6.0f} us"
-        if w["n"]
-        else "wall/cycle -"
-    )
-    pauses = f"GC {g['n']:4d} pauses, max {g['max']:6.0f} us" if g["n"] else "GC    0 pauses"
+    w = s.wall
+    wall = ""
+    if w is not None:
+        wall = (
+            f"  wall/cycle p50/p99/max {w['p50']:5.0f}/{w['p99']:5.0f}/{w['max']:6.0f} us"
+            if w["n"]
+            else "  wall/cycle -"
+        )
+    n, longest = s.gc
+    pauses = f"GC {n:4d} pauses, max {longest:6.0f} us" if n else "GC    0 pauses"
     return (
         f"t {s.t_s:6.0f} s  RSS {s.rss_mb:7.1f} MB  {s.cycles:6d} cycles  "
-        f"CPU {s.cpu_us_per_cycle:6.0f} us/cycle  {wall}  {pauses}"
+        f"CPU {s.cpu_us_per_cycle:6.0f} us/cycle{wall}  {pauses}"
     )
 
 
@@ -288,10 +318,10 @@ def _compare(label: str, first: dict[str, float], last: dict[str, float]) -> str
     )
 
 
-def _merged(ring: deque[dict[str, Histogram]], key: str) -> Histogram:
-    out = CycleClock.histogram() if key == "wall" else GcPauses.histogram()
+def _merged(ring: deque[Histogram]) -> Histogram:
+    out = CycleClock.histogram()
     for part in ring:
-        out.merge(part[key])
+        out.merge(part)
     return out
 
 
@@ -346,7 +376,7 @@ def main(argv: list[str] | None = None) -> None:
     prepare(replace(cfg, duration_s=3600.0))
     print(f"set-up (prepare) of a one-hour run: {(time.perf_counter() - t) * 1e3:.0f} ms")
     gc.collect()
-    clock, pauses = CycleClock(), GcPauses()
+    clock, pauses = CycleClock(timed=not args.realtime), GcPauses(args.sample_s)
     gc.callbacks.append(pauses)
     sampler = Sampler(clock, pauses, args.sample_s)
     sampler.start()
@@ -366,14 +396,14 @@ def main(argv: list[str] | None = None) -> None:
             f"{slope_mb_per_hour(points, MINUTE_S):+.2f} MB/hour after the first minute "
             "(target < 5)"
         )
-    last = {key: _merged(sampler.last, key) for key in ("wall", "gc")}
+    last_wall = _merged(sampler.last)
     cpu_last = sum(c for c, _ in sampler.cpu_last), sum(n for _, n in sampler.cpu_last)
     cpu_first = sampler.cpu_first
     if cpu_first[1] and cpu_last[1]:
         a, b = cpu_first[0] / cpu_first[1] * 1e6, cpu_last[0] / cpu_last[1] * 1e6
         print(f"CPU per cycle (process): first minute {a:.0f} us, last {b:.0f} us ({_pct(a, b)})")
     if not args.realtime:
-        print(_compare("wall per cycle", sampler.first["wall"].summary(), last["wall"].summary()))
+        print(_compare("wall per cycle", sampler.first.summary(), last_wall.summary()))
         p50s = sampler.p50s
         end = p50s[-1][0] if p50s else 0.0
         early = [p for t, p in p50s if t <= MINUTE_S + 1e-6]
@@ -386,7 +416,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{slope_mb_per_hour(p50s):+.0f} us/hour (range {min(p for _, p in p50s):.0f}-"
                 f"{max(p for _, p in p50s):.0f} us)"
             )
-    g1, g2 = sampler.first["gc"].summary(), last["gc"].summary()
+    g1, g2 = pauses.first.summary(), pauses.last().summary()
     print(
         f"GC pauses: first minute {g1['n']} (max {g1['max']:.0f} us, p99 {g1['p99']:.0f}), "
         f"last minute {g2['n']} (max {g2['max']:.0f} us, p99 {g2['p99']:.0f})"
