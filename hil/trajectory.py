@@ -491,7 +491,7 @@ class JointTrajectory:
         period = _finite("period_s", period_s)
         start = self._workspace.start_s
         n = self.step_count(period_s, end_s)
-        times = start + period * np.arange(n)
+        times: FloatArray = start + period * np.arange(n, dtype=float)
         q, q_dot, q_ddot = self.evaluate(times)
         if stroke_m is not None:
             check_stroke(q, times, stroke_m)
