@@ -1185,9 +1185,10 @@ class ControllerNode:
         return math.copysign(limit, value)
 
     def in_slack(self, until: float) -> None:
-        """Slack work (a realtime master, once the cycle's commands are out): the desired
-        trajectory's next block computed ahead (:mod:`hil.joint_window`) if it fits before
-        ``until`` (``time.monotonic()``); otherwise it is computed when its first step comes."""
+        """Slack work (a realtime master once the cycle's commands are out; a lock-step loop
+        between two cycles, ``until`` infinite): the desired trajectory's next block computed
+        ahead (:mod:`hil.joint_window`), in pieces, as far as they fit before ``until``
+        (``time.monotonic()``); what is left is computed when its first step comes."""
         active = self.lifecycle.active_cycle
         step = -1 if active is None else self.cycle - active  # before activation: block 0
         if step < self.steps:

@@ -14,9 +14,9 @@ at a time; the values as floats; the six legs' :class:`Desired` columns 32 steps
 and the realtime masters call :meth:`ControllerNode.in_slack
 <hil.controller_node.ControllerNode.in_slack>` once the cycle's commands are out, which runs
 the next block's pieces as long as each one's last measured cost fits in the slack left;
-there are ``block_steps`` cycles to do it in. What is left of a block when its first step
-comes is built then (lock-step, a follower process, a loop without slack), counted in
-:attr:`JointWindow.on_demand`.
+there are ``block_steps`` cycles to do it in; the lock-step loops call it between two
+cycles, with no limit. What is left of a block when its first step comes is built then (a
+follower controller process, a loop without slack), counted in :attr:`JointWindow.on_demand`.
 
 The stroke check of the whole run happens at start (:meth:`JointWindow.check_stroke`) without
 keeping anything: every trajectory holds its last pose from ``settled_s`` on, so the check

@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import itertools
+import math
 import os
 import queue
 import random
@@ -787,6 +788,7 @@ def run_lockstep(
             settle(lambda k=k: controller.cycle_complete(k))  # type: ignore[misc]
             controller.on_deadline()
             drain()
+            controller.in_slack(math.inf)  # the trajectory's next block, between cycles
             if progress is not None:
                 progress(k)
             k += 1

@@ -18,6 +18,7 @@ error instead of hanging.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -366,6 +367,7 @@ def _run_controller_loop(
                         break
                     node.handle(msg)
                     stats.frames_handled += 1
+                node.in_slack(math.inf)  # the trajectory's next block, between cycles
                 k += 1
             if killed is None:
                 node.stop_network()
