@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -214,9 +215,9 @@ def serve_emulator(
     stats.cycles = node.cycle + 1
     stats.extra |= {
         "missing_commands": dict(node.missing_commands),
-        "rejected": len(node.rejected),
+        "rejected": node.rejected.total,
         "rejections": {r.value: c for r, c in node.decoder.rejections.items()},
-        "encode_errors": len(node.encode_errors),
+        "encode_errors": node.encode_errors.total,
         "final_pose": driven.plant.pose.tolist(),
         "drive_states": [s.name for s in node.drive_states()],
         "emcy_sent": [list(e) for e in node.emcy_sent],
@@ -376,6 +377,7 @@ def _run_controller_loop(
                         break
                     node.handle(msg)
                     stats.frames_handled += 1
+                node.in_slack(math.inf)  # the trajectory's next block, between cycles
                 k += 1
             if killed is None:
                 node.stop_network()
@@ -393,6 +395,7 @@ def _run_controller_loop(
             "lifecycle": node.transitions(),
             "monitor_trips": [str(trip) for trip in node.monitor.trips[:200]],
             "active_cycle": node.lifecycle.active_cycle,
+            "desired_trajectory": node.desired_rows.stats(),
             "transmit": bus.stats(),
         }
     )
