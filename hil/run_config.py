@@ -5,8 +5,8 @@ command-line options ``--duration-s``, ``--rate-hz``, ``--substeps``, ``--blend-
 every file it names (bus profile, DBC, parameter file), the ``[monitor]``, ``[safe_stop]`` and
 ``[faults]`` tables, the controller's settings, and the rules that tie them together:
 
-* ``duration_s x rate_hz <= MAX_RUN_CYCLES`` (the run's tables are per cycle) and
-  ``duration_s >= 1 / rate_hz`` (at least one control cycle);
+* ``duration_s >= 1 / rate_hz`` (at least one control cycle; a long run is bounded only by
+  ``MAX_DURATION_S``: its memory does not grow with its length, README "Long runs");
 * the plant's substep ``1 / (rate_hz x substeps) <= MAX_SUBSTEP_S`` (longer, and a braked
   platform's integration diverges: measured, runs at 6-7 Hz with one substep end in a
   singular constraint system);
@@ -44,12 +44,14 @@ if TYPE_CHECKING:
     from hil.protocol.profiles import Profile
     from plant_emulator.params import PlatformParams
 
-MAX_DURATION_S = 3600.0
-"""Longest run, s."""
-MAX_RUN_CYCLES = 600_000
-"""Most control cycles of one run (duration x rate: 10 min at 1 kHz). The run keeps tables per
-cycle (the desired trajectory, the log): ``prepare()`` alone held 67 MB for 60 001 cycles
-(tracemalloc, 60 s at 1 kHz), so the limit keeps a run's tables below about a gigabyte."""
+MAX_DURATION_S = 86_400.0
+"""Longest run, s (a day: a rig is held for hours)."""
+MAX_RUN_CYCLES = 864_000_000
+"""Most control cycles of one run (``MAX_DURATION_S`` at the profiles' highest rate, 10 kHz),
+the bound of every cycle number in a run configuration. Not a memory bound: the desired
+trajectory is evaluated in bounded blocks (:mod:`hil.joint_window`), the run log is decimated
+beyond ``LoopConfig.log_max_rows`` and every detail log is bounded, so a run's memory does not
+grow with its length (README "Long runs")."""
 MAX_SUBSTEPS = 100
 MAX_SUBSTEP_S = 0.1
 """Longest plant integration substep, s (5 Hz with the default 2 substeps is the limit)."""
@@ -145,14 +147,6 @@ def check_loop_config(cfg: LoopConfig) -> CheckedConfig:
     if cfg.rate_hz is not None:
         profile = profile.replace(rate_hz=cfg.rate_hz)
     cycles = cfg.duration_s * profile.rate_hz
-    if cycles > MAX_RUN_CYCLES:
-        raise _fail(
-            "duration_s",
-            cfg.duration_s,
-            f"at {profile.rate_hz:g} Hz is {cycles:.0f} control cycles: duration_s x rate_hz "
-            f"must be <= {MAX_RUN_CYCLES} (at most {MAX_RUN_CYCLES / profile.rate_hz:g} s "
-            "at this rate)",
-        )
     if cycles < 1.0:
         raise _fail(
             "duration_s",

@@ -28,7 +28,7 @@ PARAMS_TEXT = default_params_path().read_text(encoding="utf-8")
 _BAD: list[tuple[str, object, str]] = [
     ("duration_s", 0.0, "must be > 0"),
     ("duration_s", -6.0, "must be > 0"),
-    ("duration_s", 1e9, "above the maximum 3600"),
+    ("duration_s", 1e9, "above the maximum 86400"),
     ("duration_s", math.nan, "must be finite"),
     ("duration_s", math.inf, "must be finite"),
     ("duration_s", "6", "must be a number"),
@@ -48,7 +48,7 @@ _BAD: list[tuple[str, object, str]] = [
     ("frame_loss_seed", -1, "below the minimum 0"),
     ("frame_loss_seed", 2**32, "above the maximum 4294967295"),
     ("kill_controller_at_cycle", -1, "below the minimum 0"),
-    ("kill_controller_at_cycle", MAX_RUN_CYCLES + 1, "above the maximum 600000"),
+    ("kill_controller_at_cycle", MAX_RUN_CYCLES + 1, "above the maximum 8.64e8"),
 ]
 
 
@@ -68,10 +68,6 @@ def test_every_number_of_the_run_has_both_bounds() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "says"),
     [
-        (
-            {"duration_s": 3600.0},  # 3.6e6 cycles at 1 kHz: terabytes before, refused now
-            "duration_s x rate_hz must be <= 600000 (at most 600 s at this rate)",
-        ),
         ({"duration_s": 1e-4}, "must be >= one control period 1 / rate_hz = 0.001 s"),
         ({"rate_hz": 6.0, "substeps": 1}, "1 / (rate_hz x substeps) must be <= 0.1 s"),
         ({"rate_hz": 5.0, "substeps": 1}, "use --substeps 2 or more"),
@@ -102,10 +98,10 @@ def test_rules_across_fields_are_named(kwargs: dict[str, object], says: str) -> 
     assert says in str(info.value), str(info.value)
 
 
-def test_a_lower_rate_allows_a_longer_run() -> None:
-    LoopConfig(duration_s=2400.0, rate_hz=250.0, profile="classical-1M")  # 600 000 cycles
-    with pytest.raises(ConfigError, match=r"at most 2400 s at this rate"):
-        LoopConfig(duration_s=2400.1, rate_hz=250.0, profile="classical-1M")
+def test_a_day_long_run_is_accepted_and_a_longer_one_refused() -> None:
+    LoopConfig(duration_s=86_400.0)  # 8.64e7 cycles at 1 kHz: memory is flat ("Long runs")
+    with pytest.raises(ConfigError, match=r"above the maximum 86400"):
+        LoopConfig(duration_s=86_400.1, rate_hz=250.0, profile="classical-1M")
 
 
 @pytest.mark.parametrize(
@@ -219,6 +215,6 @@ def test_python_m_hil_duration_cap_is_one_line(tmp_path: Path) -> None:
     assert done.returncode == 2
     assert done.stderr.splitlines() == [
         "hil demo: error: config 'duration_s' (--duration-s): value 1000000000.0 is above the "
-        "maximum 3600"
+        "maximum 86400"
     ]
     assert not out.exists()
