@@ -44,7 +44,6 @@ LEVERS = (
     "deferred_recording",
     "advance_in_slack",
     "sleep_wait",
-    "cpu_latency",
 )
 LOAD_CODE = "while True: pass"
 
@@ -74,7 +73,6 @@ def _one(rate: float, out: Path, opts: dict[str, Any], off: str | None) -> dict[
         defer_recording=off != "deferred_recording",
         integrate_in_slack=off != "advance_in_slack",
         mlock=True,  # as `hil demo --realtime`
-        cpu_latency=off != "cpu_latency",  # as `hil demo --realtime`
     )
     import contextlib
     import io

@@ -478,7 +478,6 @@ def _realtime_options(args: argparse.Namespace) -> object:
         rt_priority=args.rt_priority,
         cpus=cpus,
         mlock=True,
-        cpu_latency=True,
         sync_source=sync,
     )
     uses_kernel_sync(options, args.interface)  # --sync kernel off SocketCAN: refused now

@@ -89,7 +89,7 @@ class RealtimeOptions:
     defer_recording: bool = True  # MCAP frames written by a writer process, not as they pass
     sync_source: str = "auto"  # "python", "kernel" (SocketCAN BCM) or "auto" (kernel there)
     switch_interval_s: float | None = None  # the GIL's switch interval; None: Python's 5 ms
-    cpu_latency: bool = False  # hold /dev/cpu_dma_latency at 0 (the CLI's realtime runs: on)
+    cpu_latency: bool = False  # hold /dev/cpu_dma_latency at 0 (measured worse on this VM: off)
 
     def __post_init__(self) -> None:
         if self.sync_source not in SYNC_SOURCES:
