@@ -689,11 +689,14 @@ def warm_up(cfg: Any, *, duration_s: float = 0.15) -> float:
     from dataclasses import replace
 
     from hil.lockstep import BusConfig, run_lockstep
+    from hil.protocol.profiles import load_profile
 
     t = time.perf_counter()
+    rate = cfg.rate_hz if cfg.rate_hz is not None else load_profile(cfg.profile).rate_hz
+    period = 1.0 / rate  # a rehearsal is at least one control cycle (a run's least)
     quiet = replace(
         cfg,
-        duration_s=min(duration_s, cfg.duration_s),
+        duration_s=min(max(duration_s, period), cfg.duration_s),
         bus=BusConfig("virtual", None),
         record_path=None,
         faults=None,
@@ -705,7 +708,8 @@ def warm_up(cfg: Any, *, duration_s: float = 0.15) -> float:
     logging.disable(logging.CRITICAL)  # the rehearsal's lifecycle is not the run's
     try:
         run_lockstep(quiet)
-        run_lockstep(replace(quiet, duration_s=min(0.1, quiet.duration_s), faults=fault))
+        fault_s = min(max(0.1, period), quiet.duration_s)
+        run_lockstep(replace(quiet, duration_s=fault_s, faults=fault))
     finally:
         logging.disable(logging.NOTSET)
     return time.perf_counter() - t

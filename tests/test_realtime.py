@@ -329,6 +329,15 @@ def test_the_cpu_latency_request_is_written_held_and_refused_in_one_line(
             os.close(fd)
 
 
+@pytest.mark.parametrize(("rate_hz", "duration_s"), [(5.0, 60.0), (5.0, 0.2), (1000.0, 0.001)])
+def test_the_warm_up_rehearses_any_valid_run(rate_hz: float, duration_s: float) -> None:
+    """The rehearsal is at least one control cycle and at most the run: at 5 Hz (the SocketCAN
+    tier's rate) its 0.15 s would be under one period, a configuration refused at build."""
+    from hil.realtime import warm_up
+
+    assert warm_up(LoopConfig(rate_hz=rate_hz, duration_s=duration_s, controller="pid")) > 0
+
+
 def test_gc_control_freezes_then_gives_the_collector_back() -> None:
     assert gc.isenabled()
     control = GcControl(True)
