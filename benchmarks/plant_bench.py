@@ -10,7 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from plant_emulator.params import load_params
+from hil.platform.params import load_params
 from plant_emulator.plant import Plant
 
 PERIOD_S = 1e-3

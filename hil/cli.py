@@ -35,10 +35,10 @@ from typing import Any, NoReturn
 import can
 
 from hil.errors import ConfigError, HilError, LogDamagedError, RunError
+from hil.platform.errors import PlantError
 from hil.protocol.busload import bus_load, format_report
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import load_profile, shipped_profile_names
-from plant_emulator.errors import PlantError
 
 EXIT_OK = 0
 EXIT_PROBLEM = 1

@@ -60,8 +60,8 @@ from hil.lockstep import (
 from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown, within_factor
 from hil.monitor import LOSSY_BUS
 from hil.outcome import Outcome, run_outcome
+from hil.platform.params import PlatformParams, load_params
 from hil.runlog import RunLog
-from plant_emulator.params import PlatformParams, load_params
 
 CONTROLLERS: tuple[str, ...] = ("fafs", "as", "ccc", "pid")
 """Compared controllers, in table order: the paper's three (fafs, A-S, PID) and ref. [23]."""

@@ -51,6 +51,14 @@ from hil.controllers.base import (
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import ConfigError, HilError, RunError
 from hil.joint_window import JointWindow
+from hil.platform.errors import ParameterError
+from hil.platform.kinematics import Kinematics
+from hil.platform.params import (
+    PlatformParams,
+    default_params_path,
+    params_from_dict,
+    read_params_file,
+)
 from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
 from hil.protocol.profiles import Profile
@@ -60,16 +68,8 @@ from hil.run_config import check_loop_config
 from hil.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
 from hil.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from plant_emulator.drive import DrivenPlant
-from plant_emulator.errors import ParameterError
 from plant_emulator.faults import FaultPlan
-from plant_emulator.kinematics import Kinematics
 from plant_emulator.node import EmulatorNode, TruthHook
-from plant_emulator.params import (
-    PlatformParams,
-    default_params_path,
-    params_from_dict,
-    read_params_file,
-)
 from plant_emulator.plant import Plant
 
 DEFAULT_PROFILE = "fd-1M-8M"

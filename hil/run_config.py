@@ -34,24 +34,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from hil.errors import ConfigError
+from hil.platform.params import MAX_SEED
 from hil.protocol.profiles import RANGES as PROFILE_RANGES
-from hil.schema import Field, show
-from plant_emulator.params import MAX_SEED
+from hil.schema import MAX_DURATION_S, MAX_RUN_CYCLES, Field, show
 
 if TYPE_CHECKING:
     from hil.lockstep import LoopConfig
+    from hil.platform.params import PlatformParams
     from hil.protocol.codec import Protocol
     from hil.protocol.profiles import Profile
-    from plant_emulator.params import PlatformParams
 
-MAX_DURATION_S = 86_400.0
-"""Longest run, s (a day: a rig is held for hours)."""
-MAX_RUN_CYCLES = 864_000_000
-"""Most control cycles of one run (``MAX_DURATION_S`` at the profiles' highest rate, 10 kHz),
-the bound of every cycle number in a run configuration. Not a memory bound: the desired
-trajectory is evaluated in bounded blocks (:mod:`hil.joint_window`), the run log is decimated
-beyond ``LoopConfig.log_max_rows`` and every detail log is bounded, so a run's memory does not
-grow with its length (README "Long runs")."""
 MAX_SUBSTEPS = 100
 MAX_SUBSTEP_S = 0.1
 """Longest plant integration substep, s (5 Hz with the default 2 substeps is the limit)."""
@@ -132,13 +124,13 @@ def check_loop_config(cfg: LoopConfig) -> CheckedConfig:
     """Validate the whole run configuration (module docstring); returns what it loaded."""
     from hil.controllers.base import MODEL_PARAMS_KEY, is_model_based, make_leg_units
     from hil.monitor import SCHEMA as MONITOR_SCHEMA
+    from hil.platform.params import load_params
     from hil.protocol.busload import check_budget
     from hil.protocol.codec import Protocol
     from hil.protocol.profiles import load_profile
     from hil.safe_stop import load_config
     from hil.schema import validate
     from plant_emulator.faults import FaultPlan, PayloadChange
-    from plant_emulator.params import load_params
 
     check_fields(cfg)
     monitor = validate(cfg.monitor, MONITOR_SCHEMA, "monitor.")
@@ -196,7 +188,7 @@ def check_loop_config(cfg: LoopConfig) -> CheckedConfig:
 
 
 def _platform_mass_range() -> Field:
-    from plant_emulator.params import RANGES
+    from hil.platform.params import RANGES
 
     return RANGES["platform.mass_kg"]
 
@@ -209,8 +201,8 @@ def _signal_range(protocol: Protocol, message: str, signal: str) -> tuple[float,
 def check_params_against_dbc(params: PlatformParams, protocol: Protocol, *, fd: bool) -> None:
     """The drives of ``params`` must fit the wire: force limit and stroke within the DBC's
     ``force_n`` and ``position_m`` ranges (read from the DBC, as the codec does)."""
+    from hil.platform.errors import ParameterError
     from hil.protocol.codec import COMMAND, FEEDBACK, FEEDBACK_FD, UNIT
-    from plant_emulator.errors import ParameterError
 
     lo, hi = _signal_range(protocol, UNIT if fd else COMMAND, "force_n")
     carried = min(hi, -lo)

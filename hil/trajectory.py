@@ -51,7 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil.controllers.base import Desired
 from hil.errors import HilError
-from plant_emulator.kinematics import Kinematics
+from hil.platform.kinematics import Kinematics
 
 FloatArray = NDArray[np.float64]
 Sample = tuple[FloatArray, FloatArray, FloatArray]

@@ -3,8 +3,8 @@
 Independent of CAN; the emulator node adds the bus around :class:`plant_emulator.plant.Plant`.
 """
 
-from plant_emulator.errors import KinematicsError, ParameterError, PlantError, StateError
-from plant_emulator.params import PlatformParams, default_params_path, load_params
+from hil.platform.errors import KinematicsError, ParameterError, PlantError, StateError
+from hil.platform.params import PlatformParams, default_params_path, load_params
 
 __all__ = [
     "KinematicsError",

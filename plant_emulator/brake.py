@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.platform.dynamics import Dynamics
+from hil.platform.errors import StateError
+from hil.platform.kinematics import rotation
 from plant_emulator import kernel
-from plant_emulator.dynamics import Dynamics
-from plant_emulator.errors import StateError
-from plant_emulator.kinematics import rotation
 
 FloatArray = NDArray[np.float64]
 

@@ -22,10 +22,10 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hil.platform.errors import StateError
+from hil.platform.params import DriveParams
 from plant_emulator import kernel
 from plant_emulator.brake import LegConstraints
-from plant_emulator.errors import StateError
-from plant_emulator.params import DriveParams
 from plant_emulator.plant import Plant
 
 FloatArray = NDArray[np.float64]

@@ -92,14 +92,13 @@ from numpy.typing import NDArray
 
 from hil.bounded_log import BoundedLog
 from hil.errors import ConfigError, EncodeError
+from hil.platform.errors import StateError
+from hil.platform.params import MAX_SEED
+from hil.platform.params import RANGES as PARAM_RANGES
 from hil.protocol.cia402 import EmcyCode
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import MAX_MESSAGES
-from hil.run_config import MAX_RUN_CYCLES
-from hil.schema import Field, fail, validate
-from plant_emulator.errors import StateError
-from plant_emulator.params import MAX_SEED
-from plant_emulator.params import RANGES as PARAM_RANGES
+from hil.schema import MAX_RUN_CYCLES, Field, fail, validate
 
 FloatArray = NDArray[np.float64]
 

@@ -1,6 +1,6 @@
-"""Compiled integration kernel: the same equations as :mod:`plant_emulator.dynamics`.
+"""Compiled integration kernel: the same equations as :mod:`hil.platform.dynamics`.
 
-:class:`plant_emulator.dynamics.Dynamics` is the readable numpy statement of the model and the
+:class:`hil.platform.dynamics.Dynamics` is the readable numpy statement of the model and the
 reference the tests validate by invariants; this module is the same model written as scalar
 loops so that numba can compile it (about 200x faster than the numpy version, which is what
 lets the emulator run well above real time at 1 kHz). Tests check both agree to rounding.
@@ -270,7 +270,7 @@ def rotation_from_trig(
     cos3: np.ndarray, sin3: np.ndarray, out: np.ndarray
 ) -> None:  # pragma: no cover
     """``R = Rz(gamma) Ry(beta) Rx(alpha)`` from numpy's cos/sin of the angles, written as
-    :func:`plant_emulator.kinematics.rotation` writes it."""
+    :func:`hil.platform.kinematics.rotation` writes it."""
     ca, cb, cg = cos3[0], cos3[1], cos3[2]
     sa, sb, sg = sin3[0], sin3[1], sin3[2]
     out[0, 0] = cg * cb
@@ -289,7 +289,7 @@ def leg_geometry(  # pragma: no cover - compiled
     pose: np.ndarray, lever: np.ndarray, base: np.ndarray, lengths: np.ndarray, jac: np.ndarray
 ) -> None:
     """Leg lengths and the Jacobian from the lever arms ``r_i = R t_i`` (rows of ``lever``):
-    :meth:`plant_emulator.kinematics.Kinematics.legs` and ``jacobian`` in scalar form.
+    :meth:`hil.platform.kinematics.Kinematics.legs` and ``jacobian`` in scalar form.
 
     ``s = p + r - b``; the squared length sums in einsum's order on this data,
     ``(s_x^2 + s_z^2) + s_y^2``; ``n = s / l``; ``r x n`` as :func:`numpy.cross` computes it.

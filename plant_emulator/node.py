@@ -66,13 +66,13 @@ import numpy as np
 
 from hil.bounded_log import BoundedLog
 from hil.errors import EncodeError
+from hil.platform.errors import StateError
 from hil.protocol.cia402 import EmcyCode, EmcyReason, ErrorRegister, State, statusword
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
 from hil.protocol.sync import first_cycle, unwrap
 from plant_emulator.brake import LegMode
 from plant_emulator.drive import DrivenPlant, FloatArray
 from plant_emulator.drive_state import RAMP_COMPLETE, RAMP_STATES, DriveStateMachine, Event
-from plant_emulator.errors import StateError
 
 NMT_START = 0x01
 """CANopen NMT command 'start remote node'."""

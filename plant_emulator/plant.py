@@ -19,11 +19,11 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hil.platform.dynamics import Dynamics, DynamicsTerms
+from hil.platform.errors import ParameterError, StateError
+from hil.platform.kinematics import Kinematics, pose_rate_from_twist
+from hil.platform.params import MAX_TILT_RAD, PlatformParams, load_params
 from plant_emulator import kernel
-from plant_emulator.dynamics import Dynamics, DynamicsTerms
-from plant_emulator.errors import ParameterError, StateError
-from plant_emulator.kinematics import Kinematics, pose_rate_from_twist
-from plant_emulator.params import MAX_TILT_RAD, PlatformParams, load_params
 
 FloatArray = NDArray[np.float64]
 Integrator = Literal["rk4", "semi-implicit-euler"]

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from plant_emulator.params import PlatformParams, load_params
+from hil.platform.params import PlatformParams, load_params
 
 # tests/socketcan needs a kernel with real vcan: tools/vcan/run-tier.sh runs it (natively, or in
 # a QEMU microVM) with STEWART_SOCKETCAN_TIER=1. A plain `pytest` leaves it out.

@@ -19,10 +19,10 @@ from hil.controllers import (
 from hil.controllers.regressor import true_parameters
 from hil.lockstep import LoopConfig, RunResult, run_lockstep
 from hil.monitor import LOSSY_BUS
+from hil.platform.kinematics import Kinematics
+from hil.platform.params import PlatformParams
 from hil.protocol.codec import Protocol
 from hil.trajectory import JointTrajectory, paper_trajectory
-from plant_emulator.kinematics import Kinematics
-from plant_emulator.params import PlatformParams
 from plant_emulator.plant import Plant
 from tests.test_fafs import _mutable_reachable
 

@@ -7,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from hil.platform.params import PlatformParams
 from plant_emulator.brake import LegMode, leg_dynamics, leg_dynamics_compiled
 from plant_emulator.drive import DrivenPlant, LegDrives
-from plant_emulator.params import PlatformParams
 from plant_emulator.plant import Plant
 
 PERIOD_S = 1e-3
@@ -180,8 +180,8 @@ def test_a_diverged_braked_plant_is_a_state_error_not_a_linalg_traceback(
     """A substep of 0.5 s (beyond the run's limit of 0.1 s, hil.run_config.MAX_SUBSTEP_S) lets
     a braked, moving platform diverge until the brakes' system is singular: that is a
     StateError (one line at the command line), not numpy's LinAlgError. At 0.1 s it holds."""
+    from hil.platform.errors import StateError
     from hil.run_config import MAX_SUBSTEP_S
-    from plant_emulator.errors import StateError
 
     twist = [0.0, 0.0, 0.3, 0.1, 0.0, 0.0]
     diverging = Plant(params, substeps=1)

@@ -137,9 +137,9 @@ def test_no_leg_unit_can_reach_another_in_memory() -> None:
     proto = Protocol.load()
     units = make_leg_units("fafs")
     desired = paper_trajectory()
+    from hil.platform.kinematics import Kinematics
+    from hil.platform.params import load_params
     from hil.trajectory import JointTrajectory
-    from plant_emulator.kinematics import Kinematics
-    from plant_emulator.params import load_params
 
     p = load_params()
     table = JointTrajectory(desired, Kinematics(p.base_joints_m, p.top_joints_m)).tabulate(

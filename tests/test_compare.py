@@ -32,9 +32,9 @@ from hil.lockstep import (
 from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown
 from hil.monitor import LOSSY_BUS
 from hil.outcome import Outcome
+from hil.platform.errors import ParameterError
+from hil.platform.params import PlatformParams
 from hil.runlog import RunLog
-from plant_emulator.errors import ParameterError
-from plant_emulator.params import PlatformParams
 
 
 @pytest.fixture(scope="module")

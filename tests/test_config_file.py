@@ -19,10 +19,10 @@ from hil.config_file import MAX_CONFIG_BYTES, read_text, read_toml
 from hil.controllers.base import make_leg_units
 from hil.errors import ConfigError, HilError
 from hil.lockstep import load_run_config
+from hil.platform.errors import ParameterError, PlantError
+from hil.platform.params import default_params_path, load_params
 from hil.protocol.profiles import load_profile
 from hil.trajectory import TrajectoryError, load_csv_trajectory
-from plant_emulator.errors import ParameterError, PlantError
-from plant_emulator.params import default_params_path, load_params
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_TEXT = default_params_path().read_text(encoding="utf-8")

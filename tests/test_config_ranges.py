@@ -26,16 +26,16 @@ from hil.controllers.fafs import FafsConfig
 from hil.controllers.pid import PidConfig
 from hil.errors import ConfigError
 from hil.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.platform.errors import ParameterError
+from hil.platform.params import RANGES as PARAM_RANGES
+from hil.platform.params import params_from_dict, read_params_file
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import RANGES as PROFILE_RANGES
 from hil.protocol.profiles import load_profile, profile_from_dict, shipped_profile_names
 from hil.run_config import FIELDS as RUN_FIELDS
 from hil.safe_stop import SCHEMA as SAFE_STOP_SCHEMA
 from hil.schema import Field, validate
-from plant_emulator.errors import ParameterError
 from plant_emulator.faults import _PLAN, _SCHEMAS, FaultPlan
-from plant_emulator.params import RANGES as PARAM_RANGES
-from plant_emulator.params import params_from_dict, read_params_file
 from plant_emulator.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from hil.platform.params import PlatformParams
 from plant_emulator.drive import DrivenPlant, LegDrives, quantize
-from plant_emulator.params import PlatformParams
 from plant_emulator.plant import Plant
 
 

@@ -1,6 +1,6 @@
 """The coupled dynamics, validated by invariants and independent derivations.
 
-Independent pieces written here, not taken from plant_emulator.dynamics:
+Independent pieces written here, not taken from hil.platform.dynamics:
 * kinetic energy of all 13 bodies from finite-differenced body positions and orientations;
 * gravity potential of all 13 bodies;
 * Lagrange's equations by finite differences of that Lagrangian;
@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator.dynamics import Dynamics
-from plant_emulator.kinematics import Kinematics, euler_rate_matrix, rotation, twist_from_pose_rate
-from plant_emulator.params import PlatformParams
+from hil.platform.dynamics import Dynamics
+from hil.platform.kinematics import Kinematics, euler_rate_matrix, rotation, twist_from_pose_rate
+from hil.platform.params import PlatformParams
 from plant_emulator.plant import Plant
 from tests.conftest import paper_pose
 

@@ -15,12 +15,12 @@ import can
 import numpy as np
 import pytest
 
+from hil.platform.params import PlatformParams
 from hil.protocol.cia402 import EmcyCode, State, statusword
 from hil.protocol.codec import NMT, Decoded, Protocol
 from plant_emulator.brake import LegMode
 from plant_emulator.drive import DrivenPlant, LegDrives
 from plant_emulator.node import EmulatorNode, brake_release_periods
-from plant_emulator.params import PlatformParams
 from plant_emulator.plant import Plant
 
 PERIOD_S = 1e-3

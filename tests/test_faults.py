@@ -18,9 +18,11 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
+from hil.platform.errors import ParameterError
+from hil.platform.kinematics import rotation
+from hil.platform.params import PlatformParams
 from hil.protocol.cia402 import EmcyCode
 from hil.protocol.codec import Decoded, Protocol, Reason, Rejected
-from plant_emulator.errors import ParameterError
 from plant_emulator.faults import (
     BusFault,
     DriveFault,
@@ -31,8 +33,6 @@ from plant_emulator.faults import (
     SensorNoise,
     SensorStuck,
 )
-from plant_emulator.kinematics import rotation
-from plant_emulator.params import PlatformParams
 from plant_emulator.plant import Plant
 
 PERIOD_S = 0.001

@@ -11,14 +11,14 @@ import pytest
 
 from hil.controllers.base import Desired
 from hil.joint_window import KEEP_BLOCKS, JointWindow, TabledRows
+from hil.platform.kinematics import Kinematics
+from hil.platform.params import PlatformParams
 from hil.trajectory import (
     HoldTrajectory,
     JointTrajectory,
     TrajectoryError,
     paper_trajectory,
 )
-from plant_emulator.kinematics import Kinematics
-from plant_emulator.params import PlatformParams
 
 
 @pytest.fixture()

@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plant_emulator.errors import KinematicsError
-from plant_emulator.kinematics import (
+from hil.platform.errors import KinematicsError
+from hil.platform.kinematics import (
     Kinematics,
     euler_rate_matrix,
     pose_rate_from_twist,
     rotation,
     twist_from_pose_rate,
 )
-from plant_emulator.params import PlatformParams
+from hil.platform.params import PlatformParams
 from tests.conftest import paper_pose
 
 

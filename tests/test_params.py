@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from plant_emulator.errors import ParameterError
-from plant_emulator.params import default_params_path, load_params, params_from_dict
+from hil.platform.errors import ParameterError
+from hil.platform.params import default_params_path, load_params, params_from_dict
 
 
 def _raw() -> dict[str, Any]:

@@ -17,7 +17,7 @@ from hil.controllers import (
     make_leg_units,
 )
 from hil.controllers.pid import KD_DEMO, KD_PAPER_TABLE1, PidConfig, PidUnit, config_from_params
-from plant_emulator.params import PlatformParams
+from hil.platform.params import PlatformParams
 
 DT = 0.001
 # (m_lower + m_upper + 1.3 m_platform / 6) g = (92.11 + 51.81 + 1.3 * 1216.9 / 6) * 9.81

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from hil.controllers.regressor import PlatformModel, true_parameters
-from plant_emulator.dynamics import Dynamics
-from plant_emulator.kinematics import Kinematics, pose_rate_from_twist
-from plant_emulator.params import PlatformParams
+from hil.platform.dynamics import Dynamics
+from hil.platform.kinematics import Kinematics, pose_rate_from_twist
+from hil.platform.params import PlatformParams
 
 
 def _states(params: PlatformParams, n: int, seed: int) -> list[tuple[np.ndarray, ...]]:

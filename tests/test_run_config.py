@@ -18,9 +18,9 @@ import pytest
 from hil.cli import main
 from hil.errors import ConfigError
 from hil.lockstep import LoopConfig, prepare
+from hil.platform.errors import ParameterError
+from hil.platform.params import default_params_path
 from hil.run_config import FIELDS, MAX_RUN_CYCLES
-from plant_emulator.errors import ParameterError
-from plant_emulator.params import default_params_path
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_TEXT = default_params_path().read_text(encoding="utf-8")

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.platform.kinematics import Kinematics
+from hil.platform.params import PlatformParams
 from hil.trajectory import (
     HoldTrajectory,
     JointTrajectory,
@@ -17,8 +19,6 @@ from hil.trajectory import (
     load_csv_trajectory,
     paper_trajectory,
 )
-from plant_emulator.kinematics import Kinematics
-from plant_emulator.params import PlatformParams
 
 CORNERS_S = (1.0, 2.0, 3.0, 4.0, 5.0)
 

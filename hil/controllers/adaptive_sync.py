@@ -122,8 +122,8 @@ from hil.controllers.regressor import (
     PlatformModel,
     RegressorTerms,
 )
-from plant_emulator.errors import PlantError
-from plant_emulator.params import load_params
+from hil.platform.errors import PlantError
+from hil.platform.params import load_params
 
 FloatArray = NDArray[np.float64]
 

@@ -58,7 +58,7 @@ from hil.controllers.base import (
 )
 
 if TYPE_CHECKING:
-    from plant_emulator.params import PlatformParams
+    from hil.platform.params import PlatformParams
 
 NAME = "fafs"
 
@@ -108,7 +108,7 @@ def parse_config(config: Mapping[str, object]) -> FafsConfig:
 
 def q0_from_params(params: PlatformParams) -> float:
     """Mean home leg length (m) of a platform: a natural ``q0_m`` for ``coupling="normalized"``."""
-    from plant_emulator.kinematics import Kinematics
+    from hil.platform.kinematics import Kinematics
 
     kin = Kinematics(params.base_joints_m, params.top_joints_m)
     return float(kin.inverse(params.home_pose).mean())

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 from hil.controllers.base import NONNEGATIVE, Exchange, LegUnit, build_config, gain
 
 if TYPE_CHECKING:
-    from plant_emulator.params import PlatformParams
+    from hil.platform.params import PlatformParams
 
 NAME = "pid"
 

@@ -44,9 +44,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from plant_emulator.errors import KinematicsError
-from plant_emulator.kinematics import euler_rate_matrix
-from plant_emulator.params import PlatformParams
+from hil.platform.errors import KinematicsError
+from hil.platform.kinematics import euler_rate_matrix
+from hil.platform.params import PlatformParams
 
 FloatArray = NDArray[np.float64]
 
@@ -76,7 +76,7 @@ def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def rotation(angles: FloatArray) -> FloatArray:
-    """``R = Rz(gamma) Ry(beta) Rx(alpha)`` as :func:`plant_emulator.kinematics.rotation`
+    """``R = Rz(gamma) Ry(beta) Rx(alpha)`` as :func:`hil.platform.kinematics.rotation`
     (scalar math: a third of its cost, which matters at six replicas per cycle)."""
     ca, sa = math.cos(angles[0]), math.sin(angles[0])
     cb, sb = math.cos(angles[1]), math.sin(angles[1])

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from plant_emulator.errors import KinematicsError
+from hil.platform.errors import KinematicsError
 
 FloatArray = NDArray[np.float64]
 

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from plant_emulator.kinematics import rotation
-from plant_emulator.params import PlatformParams
+from hil.platform.kinematics import rotation
+from hil.platform.params import PlatformParams
 
 FloatArray = NDArray[np.float64]
 

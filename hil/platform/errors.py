@@ -1,8 +1,10 @@
-"""Exception hierarchy of the plant emulator: one root, specific subclasses."""
+"""Exception hierarchy of the platform model and the plant emulator: one root, specific
+subclasses (the model raises ``ParameterError`` and ``KinematicsError``, the emulator
+``StateError``)."""
 
 
 class PlantError(Exception):
-    """Root of every error raised by :mod:`plant_emulator`."""
+    """Root of every error raised by :mod:`hil.platform` and :mod:`plant_emulator`."""
 
 
 class ParameterError(PlantError, ValueError):

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.config_file import read_toml
+from hil.platform.errors import ParameterError
 from hil.schema import Field, as_number, format_number, show
-from plant_emulator.errors import ParameterError
 
 SCHEMA_VERSION = 1
 DEFAULT_PARAMS_NAME = "paper_platform.toml"
@@ -298,7 +298,7 @@ def _drive_behaviour(d: dict[str, Any]) -> dict[str, Any]:
 
 def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> PlatformParams:
     """Validate a parsed parameter table and build :class:`PlatformParams`."""
-    from plant_emulator.kinematics import leg_lengths  # local: kinematics imports params types
+    from hil.platform.kinematics import leg_lengths  # local: kinematics imports params types
 
     _check_types(data, _SCHEMA, "")
     if data["schema_version"] != SCHEMA_VERSION:
@@ -411,7 +411,7 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
 def _check_geometry(base: FloatArray, top: FloatArray, home: FloatArray) -> None:
     """The legs' Jacobian at the home pose must be regular: a singular geometry (coincident
     joints, a flat or collapsed platform) would make every solve of the dynamics singular."""
-    from plant_emulator.kinematics import FK_MAX_CONDITION, Kinematics
+    from hil.platform.kinematics import FK_MAX_CONDITION, Kinematics
 
     jac = Kinematics(base, top).jacobian(home)
     with np.errstate(all="ignore"):
