@@ -186,3 +186,47 @@ def test_controller_sources_never_name_the_emulator() -> None:
         for path in files
     }
     assert {k: v for k, v in bad.items() if v} == {}
+
+
+def _runtime_imports(path: Path) -> set[str]:
+    """The modules ``path`` imports when run: every import statement except those under
+    ``if TYPE_CHECKING:`` (annotations only), local imports included."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    skipped: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skipped.update(id(inner) for stmt in node.body for inner in ast.walk(stmt))
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def test_protocol_has_no_import_cycle() -> None:
+    """``hil/protocol/`` imports in one order (names, layout -> contract_check -> codec ->
+    contract ...): a depth-first search of its import graph finds no module twice on a path."""
+    modules = {
+        f"hil.protocol.{p.stem}": p
+        for p in (ROOT / "hil" / "protocol").glob("*.py")
+        if p.stem != "__init__"
+    }
+    graph = {name: _runtime_imports(path) & modules.keys() for name, path in modules.items()}
+    assert "hil.protocol.contract_check" in graph["hil.protocol.codec"]
+
+    def cycle_from(node: str, path: tuple[str, ...]) -> tuple[str, ...] | None:
+        if node in path:
+            return (*path[path.index(node) :], node)
+        for nxt in sorted(graph[node]):
+            found = cycle_from(nxt, (*path, node))
+            if found:
+                return found
+        return None
+
+    cycles = [c for name in sorted(graph) if (c := cycle_from(name, ()))]
+    assert cycles == []

@@ -40,6 +40,7 @@ import cantools
 import cantools.database.can as cdb
 
 from hil.errors import EncodeError, ProtocolError
+from hil.protocol.contract_check import check_contract as _check_contract
 from hil.protocol.e2e import MAX_LOST, STALE_WINDOW, CounterVerdict, check_counter
 from hil.protocol.fastpath import (
     CrcFunction,
@@ -53,22 +54,22 @@ from hil.protocol.fastpath import (
     compile_unpacker,
 )
 from hil.protocol.layout import COUNTER_SIGNAL, MessageLayout, Number, message_layout
+from hil.protocol.names import (  # the message names, re-exported: the codec's public names
+    COMMAND,
+    EMCY,
+    EXCHANGE,
+    FEEDBACK,
+    FEEDBACK_FD,
+    HEARTBEAT,
+    SYNC,
+    SYNC_FD,
+    UNIT,
+    default_dbc_path,
+)
+from hil.protocol.names import DBC_NAME as DBC_NAME
+from hil.protocol.names import NMT as NMT
+from hil.protocol.names import UNIT_HEARTBEAT as UNIT_HEARTBEAT
 from hil.protocol.sync import sync_counter
-
-DBC_NAME = "stewart_hil.dbc"
-
-# Message names: the only protocol facts written in Python; everything else is in the DBC.
-SYNC = "SYNC"
-SYNC_FD = "SYNC_FD"
-FEEDBACK = "FEEDBACK_{leg}"
-FEEDBACK_FD = "FEEDBACK_FD_{leg}"
-COMMAND = "COMMAND_{leg}"
-EXCHANGE = "EXCHANGE_{leg}"
-UNIT = "UNIT_{leg}"
-HEARTBEAT = "HEARTBEAT_{leg}"
-NMT = "NMT"
-UNIT_HEARTBEAT = "UNIT_HEARTBEAT_{leg}"
-EMCY = "EMCY_{leg}"
 
 # Argument order of each typed encoder, by signal name: the DBC may order its signals freely.
 _SYNC_ARGS = (COUNTER_SIGNAL, "cycle_counter")
@@ -90,11 +91,6 @@ _TYPED_ARGS: dict[str, tuple[str, ...]] = {
         "cycle_counter",
     ),
 }
-
-
-def default_dbc_path() -> Path:
-    """``dbc/stewart_hil.dbc`` of the source tree this package belongs to."""
-    return Path(__file__).resolve().parents[2] / "dbc" / DBC_NAME
 
 
 class Reason(enum.Enum):
@@ -205,9 +201,10 @@ class Protocol:
         """Load and check a DBC; ``None``: the shipped one, parsed and checked once, cached.
 
         The DBC must match the protocol contract ``dbc/contract.json``
-        (:func:`hil.protocol.contract.check_contract`): a changed wire format is refused with a
-        :class:`ProtocolError`. ``check_contract=False`` skips that (the contract generator, and
-        tests of the codec on deliberately modified DBCs); ``path=None`` is always checked.
+        (:func:`hil.protocol.contract_check.check_contract`): a changed wire format is refused
+        with a :class:`ProtocolError`. ``check_contract=False`` skips that (the contract
+        generator, and tests of the codec on deliberately modified DBCs); ``path=None`` is
+        always checked.
         """
         if path is None:
             return _default_protocol()
@@ -225,9 +222,7 @@ class Protocol:
             raise ProtocolError(f"DBC '{path}': not a CAN database")
         protocol = cls(database, source=str(path))
         if check_contract:
-            from hil.protocol.contract import check_contract as check  # imports this module
-
-            check(protocol)
+            _check_contract(protocol)
         return protocol
 
     # --- lookup ------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from hil.errors import ProtocolError
+from hil.protocol.names import SYNC, SYNC_FD
 
 if TYPE_CHECKING:
     import can
@@ -116,8 +117,6 @@ class CycleUnwrapper:
 
 def check_counter_signal(protocol: Protocol) -> None:
     """The DBC's SYNC and SYNC_FD ``cycle_counter`` must run 1..SYNC_COUNTER_OVERFLOW."""
-    from hil.protocol.codec import SYNC, SYNC_FD
-
     for name in (SYNC, SYNC_FD):
         sig = protocol.message(name).signal(CYCLE_COUNTER_SIGNAL)
         if (sig.minimum, sig.maximum) != (1, SYNC_COUNTER_OVERFLOW):
