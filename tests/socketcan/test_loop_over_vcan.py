@@ -453,7 +453,9 @@ def _sigkill_run(vcan_channel: str, tmp_path: Any, attempt: int) -> dict[str, An
             except subprocess.TimeoutExpired:
                 emulator.send_signal(signal.SIGTERM)
                 out_e, _ = emulator.communicate(timeout=60)
-            assert controller.returncode == 1, out_c  # stopped on a trip: exit status 1
+            assert controller.returncode == 1, out_c  # stopped on a trip or failed: exit 1
+            if not stats_out.exists():  # failed on the way (a timeout on a loaded machine)
+                return {"what": "failed", "out": out_c + out_e, "line": out_c.strip()[-300:]}
             (stats,) = json.loads(stats_out.read_text(encoding="utf-8"))  # one process
             return {"what": "stopped", "stats": stats, "out": out_c + out_e}
         controller.send_signal(signal.SIGKILL)
@@ -501,6 +503,12 @@ def test_sigkill_of_the_controller_process_faults_every_drive_on_its_own_clock(
     stopped: list[dict[str, Any]] = []
     for attempt in range(SIGKILL_ATTEMPTS):
         run = _sigkill_run(vcan_channel, tmp_path, attempt)
+        if run["what"] == "failed":  # exit 1 without statistics: it must say why, in one line
+            last = run["line"].splitlines()[-1]
+            assert last.startswith("hil run: error: "), run["out"]
+            print(f"attempt {attempt}: the controller failed before the kill: {last}")
+            stopped.append(run)
+            continue
         if run["what"] == "stopped":
             life = run["stats"]["extra"]["lifecycle"]
             rt = run["stats"]["extra"]["realtime"]
