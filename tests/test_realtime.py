@@ -628,12 +628,15 @@ def test_the_kernel_sync_master_starts_each_cycle_on_the_sync_it_hears(
     rt = stats.extra["realtime"]
     assert rt["sync_source"].startswith("kernel")
     assert kernels and kernels[0]._stop.is_set()  # stopped at the end of the run
-    assert stats.cycles > 240  # across at least one wrap of the counter
+    life = stats.extra["lifecycle"]
+    if life[-1]["to"] == "inactive":  # a normal end: across at least one wrap of the counter
+        assert stats.cycles > 240
+    # (a loaded machine may trip the run before the wrap: the trip's reason is checked below;
+    # the unwrapping itself is checked on the simulated clock, tests/test_sync_lockstep.py)
     assert rt["cycles_run"] + rt["cycles_skipped"] == stats.cycles
     assert rt["sync_frames_rejected"] == 0
     assert rt["interval_jitter_us"]["n"] == rt["cycles_run"] - 1
     assert (rt["overruns"] == 0) == (rt["sync_lateness_us"]["max"] < 4000.0)
-    life = stats.extra["lifecycle"]
     assert life[-1]["to"] in ("inactive", "fault")
     if life[-1]["to"] == "inactive":
         assert life[-2]["reason"] == "end of run"
