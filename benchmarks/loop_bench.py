@@ -19,12 +19,12 @@ from pathlib import Path
 import can
 import numpy as np
 
-import hil.lockstep as lockstep
-from hil.controller_node import ControllerNode
-from hil.demo import run_demo
-from hil.lockstep import LoopConfig
+import hil.runs.lockstep as lockstep
+from hil.node.controller_node import ControllerNode
 from hil.protocol.cia402 import State
 from hil.protocol.codec import Decoded
+from hil.runs.demo import run_demo
+from hil.runs.lockstep import LoopConfig
 from plant_emulator.brake import LegMode
 from plant_emulator.node import EmulatorNode
 

@@ -16,7 +16,7 @@ Run: ``make bench-realtime`` (``python -m benchmarks.realtime_bench``). Options:
   (GC control, warm-up, the deferred MCAP writer, the plant's integration in slack, sleeping
   instead of spinning before the SYNC), against all levers on.
 
-Each run is the demo's workload exactly (:func:`hil.demo.run_demo` with ``realtime``: fafs, the
+Each run is the demo's workload exactly (:func:`hil.runs.demo.run_demo` with ``realtime``: fafs, the
 paper's trajectory for 6 s, the default FD profile, MCAP recording, no figures) in a fresh
 subprocess, so that one run's interpreter state (frozen objects, scheduling policy) never
 carries into the next. For each: whether it ended normally or the trip and its reason; cycles
@@ -50,12 +50,12 @@ LOAD_CODE = "while True: pass"
 
 def _one(rate: float, out: Path, opts: dict[str, Any], off: str | None) -> dict[str, Any]:
     """One realtime demo run in this process (the child side)."""
-    from hil.demo import run_demo
-    from hil.lockstep import LoopConfig
-    from hil.realtime import RealtimeOptions
+    from hil.runs.demo import run_demo
+    from hil.runs.lockstep import LoopConfig
+    from hil.runs.realtime import RealtimeOptions
 
     if off == "sleep_wait":
-        import hil.realtime as realtime
+        import hil.runs.realtime as realtime
 
         def spin_last_ms(deadline: float) -> None:  # what the loop did before issue 11
             now = time.monotonic()
@@ -89,15 +89,15 @@ def _one(rate: float, out: Path, opts: dict[str, Any], off: str | None) -> dict[
 
 
 def _lockstep_table(rate: float) -> dict[str, float]:
-    from hil.lockstep import LoopConfig, run_lockstep
+    from hil.runs.lockstep import LoopConfig, run_lockstep
 
     return run_lockstep(LoopConfig(rate_hz=rate)).log.table2()
 
 
 def _wakeup(rate: float, seconds: float, opts: dict[str, Any]) -> dict[str, Any]:
     """The host's wake-up latency: sleep to absolute deadlines, do nothing else (the child)."""
-    from hil.realtime import RealtimeOptions, prepare_process, wait_until
-    from hil.rt_stats import Histogram
+    from hil.runs.realtime import RealtimeOptions, prepare_process, wait_until
+    from hil.runs.rt_stats import Histogram
 
     options = RealtimeOptions(
         rt_priority=opts.get("rt_priority"),
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.child:
         _child(args)
         return
-    from hil.realtime import parse_cpu_list
+    from hil.runs.realtime import parse_cpu_list
 
     rates = [float(r) for r in args.rates.split(",")]
     opts: dict[str, Any] = {"rt_priority": args.rt_priority, "emulator": args.emulator}

@@ -4,11 +4,11 @@ Run: ``python -m benchmarks.record_bench`` (``make bench-record``). Prints figur
 nothing.
 
 * **Recording**: the frames of a lock-step run of the default FD profile (``fd-1M-8M``, 1 kHz),
-  recorded as a participant records them (:class:`hil.record.FrameRecorder`: the raw frame on
+  recorded as a participant records them (:class:`hil.logs.record.FrameRecorder`: the raw frame on
   ``/can/<bus>/frames`` and every signal decoded on ``/can/<bus>/<MESSAGE>``, zstd chunks of
   16 kB), into a file in a temporary directory. Figure: frames per second, best of REPEATS.
-* **Replay-decode**: :func:`hil.replay.read_log` of that file (the verifying reader of
-  :mod:`hil.log_verify`: every record, CRC, index and statistic checked, every raw frame
+* **Replay-decode**: :func:`hil.logs.replay.read_log` of that file (the verifying reader of
+  :mod:`hil.logs.log_verify`: every record, CRC, index and statistic checked, every raw frame
   rebuilt) and the DBC decode of every frame. Frames per second.
 * Against the FD profile's frame rate at 1 kHz: per cycle SYNC_FD, 6 FEEDBACK_FD and 6 UNIT
   (13 frames), plus the six drives' heartbeats at 10 Hz: 13,060 frames/s. Target: recording
@@ -21,11 +21,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil.lockstep import LoopConfig, run_lockstep
+from hil.logs.record import FrameRecorder, McapRecorder
+from hil.logs.replay import read_log
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import load_profile
-from hil.record import FrameRecorder, McapRecorder
-from hil.replay import read_log
+from hil.runs.lockstep import LoopConfig, run_lockstep
 
 DURATION_S = 2.0
 REPEATS = 3

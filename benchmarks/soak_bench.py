@@ -14,8 +14,8 @@ Run: ``make bench-soak`` (``python -m benchmarks.soak_bench``). Options:
   ``run_controller`` and ``serve_emulator``, so it runs on older commits too).
 
 **Lock-step** (default): what ``hil run`` + ``hil emulate`` are, in one process as the issue
-measured it: :func:`hil.processes.run_controller` (the SYNC master and the six leg units, fafs,
-the default FD profile at 1 kHz) and :func:`hil.processes.serve_emulator` in a thread, on a
+measured it: :func:`hil.runs.processes.run_controller` (the SYNC master and the six leg units, fafs,
+the default FD profile at 1 kHz) and :func:`hil.runs.processes.serve_emulator` in a thread, on a
 fresh python-can virtual channel, with the paper's trajectory held after 5 s for as long as the
 run lasts (the duration is set from a short calibration run so that the run takes about
 ``--minutes``). **Realtime**: the same pair in wall-clock time (``--realtime`` of both: the
@@ -53,10 +53,10 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from hil.controllers.base import LegUnit
-from hil.lockstep import BusConfig, LoopConfig, prepare
-from hil.processes import ProcessStats, run_controller, serve_emulator
-from hil.realtime import RealtimeOptions, prepare_process, realtime_summary, warm_up
-from hil.rt_stats import Histogram
+from hil.runs.lockstep import BusConfig, LoopConfig, prepare
+from hil.runs.processes import ProcessStats, run_controller, serve_emulator
+from hil.runs.realtime import RealtimeOptions, prepare_process, realtime_summary, warm_up
+from hil.runs.rt_stats import Histogram
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 MINUTE_S = 60.0

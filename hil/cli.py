@@ -246,7 +246,7 @@ def _add_arm_argument(parser: argparse.ArgumentParser, help: str = ARM_HELP) -> 
 
 def _profile(args: argparse.Namespace) -> Any:
     """The run's bus profile (--profile, --rate-hz), validated."""
-    from hil.lockstep import DEFAULT_PROFILE
+    from hil.runs.lockstep import DEFAULT_PROFILE
 
     profile = load_profile(args.profile or DEFAULT_PROFILE)
     return profile.replace(rate_hz=args.rate_hz) if args.rate_hz is not None else profile
@@ -256,9 +256,9 @@ def _check_bus(args: argparse.Namespace, *, fd: bool, risk: str | None = None) -
     """Before anything runs or is written: the arming check (a real bus needs --arm; a bus
     that does not exist is refused either way), then a bus other than python-can's virtual
     one is opened once and closed, so that a bus that cannot be opened is one line now
-    (:mod:`hil.bus`), not a failure after the outputs were created."""
-    from hil.arming import COMMANDS_DRIVES, check_arming
-    from hil.lockstep import BusConfig
+    (:mod:`hil.bus.opener`), not a failure after the outputs were created."""
+    from hil.bus.arming import COMMANDS_DRIVES, check_arming
+    from hil.runs.lockstep import BusConfig
 
     check_arming(args.interface, args.channel, armed=args.arm, risk=risk or COMMANDS_DRIVES)
     if args.interface != "virtual":
@@ -310,8 +310,8 @@ def _failed(args: argparse.Namespace, outcome: Any, written: str = "") -> int:
 def _loop_config(args: argparse.Namespace) -> object:
     from pathlib import Path
 
-    from hil.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig, load_run_config
-    from hil.trajectory import load_csv_trajectory
+    from hil.node.trajectory import load_csv_trajectory
+    from hil.runs.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig, load_run_config
 
     trajectory = (
         load_csv_trajectory(args.trajectory, blend_s=args.blend_s) if args.trajectory else None
@@ -364,7 +364,7 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    from hil.demo import run_demo
+    from hil.runs.demo import run_demo
 
     out_dir = _check_output_dir(args.out)
     options = _realtime_options(args)
@@ -460,7 +460,7 @@ def _add_realtime_arguments(
 
 
 def _realtime_options(args: argparse.Namespace) -> object:
-    from hil.realtime import RealtimeOptions, parse_cpu_list, uses_kernel_sync
+    from hil.runs.realtime import RealtimeOptions, parse_cpu_list, uses_kernel_sync
 
     sync = getattr(args, "sync", "auto")  # hil emulate has no SYNC master
     if not args.realtime and (
@@ -494,7 +494,7 @@ def _add_record_argument(parser: argparse.ArgumentParser) -> None:
 def _print_stats(stats: object, path: str | None) -> None:
     import json
 
-    from hil.processes import write_stats
+    from hil.runs.processes import write_stats
 
     print(json.dumps(vars(stats), indent=2, default=str))
     if path:
@@ -528,9 +528,9 @@ def _recording_config(args: argparse.Namespace) -> object:
 
 
 def _run_run(args: argparse.Namespace) -> int:
-    from hil.lockstep import build_trajectory
-    from hil.outcome import run_outcome
-    from hil.processes import LockstepTimeoutError, run_controller
+    from hil.runs.lockstep import build_trajectory
+    from hil.runs.outcome import run_outcome
+    from hil.runs.processes import LockstepTimeoutError, run_controller
 
     _check_process_outputs(args)
     options = _realtime_options(args)
@@ -592,9 +592,9 @@ def _add_emulate_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_emulate(args: argparse.Namespace) -> int:
-    from hil.arming import IMPERSONATES_DRIVES
-    from hil.outcome import emulator_outcome
-    from hil.processes import LockstepTimeoutError, serve_emulator
+    from hil.bus.arming import IMPERSONATES_DRIVES
+    from hil.runs.outcome import emulator_outcome
+    from hil.runs.processes import LockstepTimeoutError, serve_emulator
 
     _check_process_outputs(args)
     options = _realtime_options(args)
@@ -625,7 +625,7 @@ def _controller_key_value(text: str) -> tuple[str, str, object]:
 
 
 def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from hil.compare import CONTROLLERS
+    from hil.runs.compare import CONTROLLERS
 
     parser = subparsers.add_parser(
         "compare",
@@ -674,7 +674,7 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
 
 
 def _run_compare(args: argparse.Namespace) -> int:
-    from hil.compare import default_jobs, run_compare
+    from hil.runs.compare import default_jobs, run_compare
 
     out_dir = _check_output_dir(args.out)
     controllers = [n.strip() for n in args.compare_controllers.split(",") if n.strip()]
@@ -798,8 +798,8 @@ def _names(text: str | None) -> list[str] | None:
 
 
 def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
-    from hil.lockstep import BusConfig
-    from hil.replay import replay_onto_bus, select_frames
+    from hil.logs.replay import replay_onto_bus, select_frames
+    from hil.runs.lockstep import BusConfig
 
     chosen = select_frames(
         frames,
@@ -816,7 +816,7 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from hil.replay import import_log, read_log
+    from hil.logs.replay import import_log, read_log
 
     if args.export and Path(args.export).suffix.lower() not in EXPORT_SUFFIXES:
         raise ConfigError(
@@ -826,7 +826,7 @@ def _run_replay(args: argparse.Namespace) -> int:
     _check_output_file(args.export, "--export")
     _check_output_file(args.import_to, "--import")
     if args.onto_bus:
-        from hil.arming import check_arming
+        from hil.bus.arming import check_arming
 
         # the log holds command frames (controlwords, forces): onto a real rig they move drives
         check_arming(args.interface, args.channel, armed=args.arm)
@@ -861,7 +861,7 @@ def _run_replay(args: argparse.Namespace) -> int:
 
 def _replay_actions(args: argparse.Namespace, contents: Any) -> int:
     """--export, --onto-bus and --against-controller on the frames read; the exit status."""
-    from hil.replay import check_dbc, export_log, replay_against_controller
+    from hil.logs.replay import check_dbc, export_log, replay_against_controller
 
     status = EXIT_OK
     buses = sorted({bus for bus, _ in contents.frames})

@@ -20,14 +20,14 @@ Fail = Callable[[str, object, str], Exception]
 """``fail(field, value, limit)`` -> the exception to raise (:func:`fail` by default)."""
 _REQUIRED = object()
 
-# Bounds of a run, shared by the run configuration (hil.run_config) and the emulator's fault
+# Bounds of a run, shared by the run configuration (hil.runs.run_config) and the emulator's fault
 # plan (plant_emulator.faults): here, so the emulator need not import the runner's config.
 MAX_DURATION_S = 86_400.0
 """Longest run, s (a day: a rig is held for hours)."""
 MAX_RUN_CYCLES = 864_000_000
 """Most control cycles of one run (``MAX_DURATION_S`` at the profiles' highest rate, 10 kHz),
 the bound of every cycle number in a run configuration. Not a memory bound: the desired
-trajectory is evaluated in bounded blocks (:mod:`hil.joint_window`), the run log is decimated
+trajectory is evaluated in bounded blocks (:mod:`hil.node.joint_window`), the run log is decimated
 beyond ``LoopConfig.log_max_rows`` and every detail log is bounded, so a run's memory does not
 grow with its length (README "Long runs")."""
 

@@ -1,5 +1,5 @@
 """An MCAP file's records from the specification's framing alone (opcode, u64 length), and the
-frames of each chunk from mcap's own reader: independent of :mod:`hil.log_verify`, so that
+frames of each chunk from mcap's own reader: independent of :mod:`hil.logs.log_verify`, so that
 the damage tests know where they damaged a log and what the reader must still give."""
 
 from __future__ import annotations

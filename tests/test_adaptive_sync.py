@@ -7,7 +7,6 @@ import can
 import numpy as np
 import pytest
 
-from hil.controller_node import ControllerNode
 from hil.controllers import (
     ControllerConfigError,
     ControllerInputError,
@@ -17,12 +16,13 @@ from hil.controllers import (
     make_leg_units,
 )
 from hil.controllers.regressor import true_parameters
-from hil.lockstep import LoopConfig, RunResult, run_lockstep
-from hil.monitor import LOSSY_BUS
+from hil.node.controller_node import ControllerNode
+from hil.node.monitor import LOSSY_BUS
+from hil.node.trajectory import JointTrajectory, paper_trajectory
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import PlatformParams
 from hil.protocol.codec import Protocol
-from hil.trajectory import JointTrajectory, paper_trajectory
+from hil.runs.lockstep import LoopConfig, RunResult, run_lockstep
 from plant_emulator.plant import Plant
 from tests.test_fafs import _mutable_reachable
 
@@ -176,8 +176,8 @@ def test_split_over_two_controller_loops_gives_the_in_process_payloads() -> None
     import threading
     import uuid
 
-    from hil.lockstep import BusConfig
-    from hil.processes import run_controller, serve_emulator
+    from hil.runs.lockstep import BusConfig
+    from hil.runs.processes import run_controller, serve_emulator
 
     nmt = Protocol.load().message("NMT").frame_id
     channel = f"as-split-{uuid.uuid4().hex}"

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.arming import ARM_OPTION, LinkKind, check_arming, ip_link_kind
+from hil.bus.arming import ARM_OPTION, LinkKind, check_arming, ip_link_kind
 from hil.errors import ConfigError
 
 

@@ -9,8 +9,8 @@ import can
 import pytest
 
 from hil.bounded_log import DETAIL_KEEP, BoundedLog
-from hil.lockstep import LoopConfig, make_controller, make_driven_plant, make_emulator, prepare
 from hil.protocol.codec import Protocol
+from hil.runs.lockstep import LoopConfig, make_controller, make_driven_plant, make_emulator, prepare
 
 PROTOCOL = Protocol.load()
 

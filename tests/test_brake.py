@@ -177,11 +177,11 @@ def test_with_every_leg_free_the_constraint_path_is_off(
 def test_a_diverged_braked_plant_is_a_state_error_not_a_linalg_traceback(
     params: PlatformParams,
 ) -> None:
-    """A substep of 0.5 s (beyond the run's limit of 0.1 s, hil.run_config.MAX_SUBSTEP_S) lets
+    """A substep of 0.5 s (beyond the run's limit of 0.1 s, hil.runs.run_config.MAX_SUBSTEP_S) lets
     a braked, moving platform diverge until the brakes' system is singular: that is a
     StateError (one line at the command line), not numpy's LinAlgError. At 0.1 s it holds."""
     from hil.platform.errors import StateError
-    from hil.run_config import MAX_SUBSTEP_S
+    from hil.runs.run_config import MAX_SUBSTEP_S
 
     twist = [0.0, 0.0, 0.3, 0.1, 0.0, 0.0]
     diverging = Plant(params, substeps=1)

@@ -1,8 +1,8 @@
-"""Opening a bus (hil/bus.py through BusConfig.open): each way it fails is one ConfigError line
-naming the interface, the channel and the fix.
+"""Opening a bus (hil/bus/opener.py through BusConfig.open): each way it fails is one ConfigError
+line naming the interface, the channel and the fix.
 
 This machine's kernel has no SocketCAN (socket(AF_CAN) fails with errno 97), so the conditions
-that need one are made with a fake sysfs tree (``hil.bus.SYSFS_ROOT``) and with python-can's
+that need one are made with a fake sysfs tree (``hil.bus.opener.SYSFS_ROOT``) and with python-can's
 ``can.Bus`` replaced by a stand-in that raises what the kernel or a driver raises."""
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ from typing import Any
 import can
 import pytest
 
-import hil.bus as bus_module
-from hil.bus import check_socketcan_device, socketcan_kernel_problem
+import hil.bus.opener as bus_module
+from hil.bus.opener import check_socketcan_device, socketcan_kernel_problem
 from hil.errors import ConfigError
-from hil.lockstep import BusConfig, LoopConfig, run_lockstep
-from hil.processes import serve_emulator
+from hil.runs.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.runs.processes import serve_emulator
 
 IFF_UP_RUNNING = "0x40c1"  # up, running, noarp (what a vcan reports)
 DOWN = "0x80"

@@ -8,10 +8,10 @@ import pytest
 
 from hil.controllers import Desired, Exchange, Measurement, make_leg_units
 from hil.controllers.ccc import CccConfig, condition_bounds
-from hil.lockstep import LoopConfig, run_lockstep
+from hil.node.trajectory import HoldTrajectory, paper_trajectory
 from hil.platform.dynamics import Dynamics
 from hil.platform.params import PlatformParams
-from hil.trajectory import HoldTrajectory, paper_trajectory
+from hil.runs.lockstep import LoopConfig, run_lockstep
 from tests.test_fafs import _mutable_reachable
 
 DT = 0.001

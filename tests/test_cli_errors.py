@@ -15,7 +15,7 @@ from typing import Any
 import can
 import pytest
 
-import hil.bus as bus_module
+import hil.bus.opener as bus_module
 from hil.cli import EXIT_USAGE, main
 
 LOG = Path(__file__).parent / "data" / "demo-fafs-0.2s.mcap"

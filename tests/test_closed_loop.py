@@ -9,11 +9,11 @@ import can
 import numpy as np
 import pytest
 
-from hil.controller_node import ControllerNode, LegPort, neighbours
 from hil.controllers.base import make_leg_units
-from hil.lockstep import LoopConfig, RunResult, run_lockstep
+from hil.node.controller_node import ControllerNode, LegPort, neighbours
+from hil.node.trajectory import HoldTrajectory, paper_trajectory
 from hil.protocol.codec import Protocol
-from hil.trajectory import HoldTrajectory, paper_trajectory
+from hil.runs.lockstep import LoopConfig, RunResult, run_lockstep
 
 SHORT = 0.3
 
@@ -137,9 +137,9 @@ def test_no_leg_unit_can_reach_another_in_memory() -> None:
     proto = Protocol.load()
     units = make_leg_units("fafs")
     desired = paper_trajectory()
+    from hil.node.trajectory import JointTrajectory
     from hil.platform.kinematics import Kinematics
     from hil.platform.params import load_params
-    from hil.trajectory import JointTrajectory
 
     p = load_params()
     table = JointTrajectory(desired, Kinematics(p.base_joints_m, p.top_joints_m)).tabulate(

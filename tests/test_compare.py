@@ -9,8 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.analysis.metrics import PAPER_TABLE2, ROWS, comparison_markdown
 from hil.cli import main
-from hil.compare import (
+from hil.errors import ConfigError
+from hil.logs.runlog import RunLog
+from hil.node.monitor import LOSSY_BUS
+from hil.platform.errors import ParameterError
+from hil.platform.params import PlatformParams
+from hil.runs.compare import (
     CONTROLLERS,
     CompareResult,
     Run,
@@ -20,8 +26,7 @@ from hil.compare import (
     payload_overrides,
     run_compare,
 )
-from hil.errors import ConfigError
-from hil.lockstep import (
+from hil.runs.lockstep import (
     LoopConfig,
     RunResult,
     make_controller,
@@ -29,12 +34,7 @@ from hil.lockstep import (
     prepare,
     run_lockstep,
 )
-from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown
-from hil.monitor import LOSSY_BUS
-from hil.outcome import Outcome
-from hil.platform.errors import ParameterError
-from hil.platform.params import PlatformParams
-from hil.runlog import RunLog
+from hil.runs.outcome import Outcome
 
 
 @pytest.fixture(scope="module")

@@ -18,11 +18,11 @@ from hil.cli import main
 from hil.config_file import MAX_CONFIG_BYTES, read_text, read_toml
 from hil.controllers.base import make_leg_units
 from hil.errors import ConfigError, HilError
-from hil.lockstep import load_run_config
+from hil.node.trajectory import TrajectoryError, load_csv_trajectory
 from hil.platform.errors import ParameterError, PlantError
 from hil.platform.params import default_params_path, load_params
 from hil.protocol.profiles import load_profile
-from hil.trajectory import TrajectoryError, load_csv_trajectory
+from hil.runs.lockstep import load_run_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_TEXT = default_params_path().read_text(encoding="utf-8")

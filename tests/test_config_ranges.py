@@ -25,15 +25,15 @@ from hil.controllers.ccc import CccConfig
 from hil.controllers.fafs import FafsConfig
 from hil.controllers.pid import PidConfig
 from hil.errors import ConfigError
-from hil.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.node.safe_stop import SCHEMA as SAFE_STOP_SCHEMA
 from hil.platform.errors import ParameterError
 from hil.platform.params import RANGES as PARAM_RANGES
 from hil.platform.params import params_from_dict, read_params_file
 from hil.protocol.codec import Protocol
 from hil.protocol.profiles import RANGES as PROFILE_RANGES
 from hil.protocol.profiles import load_profile, profile_from_dict, shipped_profile_names
-from hil.run_config import FIELDS as RUN_FIELDS
-from hil.safe_stop import SCHEMA as SAFE_STOP_SCHEMA
+from hil.runs.run_config import FIELDS as RUN_FIELDS
 from hil.schema import Field, validate
 from plant_emulator.faults import _PLAN, _SCHEMAS, FaultPlan
 from plant_emulator.plant import Plant
@@ -459,7 +459,7 @@ def test_readme_controller_table_states_the_code_ranges() -> None:
 
 
 def test_readme_run_configuration_example_loads(tmp_path: Path) -> None:
-    from hil.lockstep import LoopConfig, load_run_config
+    from hil.runs.lockstep import LoopConfig, load_run_config
 
     section = _section("### The run configuration file")
     example = section.split("```toml\n", 1)[1].split("```", 1)[0]

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from hil.analysis.metrics import ROWS
 from hil.cli import main
-from hil.metrics import ROWS
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,10 @@ from typing import Any
 
 import pytest
 
+from hil.analysis.metrics import ROWS
 from hil.cli import EXIT_OK, EXIT_PROBLEM, main
-from hil.metrics import ROWS
-from hil.outcome import Outcome, emulator_outcome, run_outcome
-from hil.replay import read_log
+from hil.logs.replay import read_log
+from hil.runs.outcome import Outcome, emulator_outcome, run_outcome
 
 ENABLE_FAULT = """
 [faults]

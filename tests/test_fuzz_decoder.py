@@ -16,8 +16,8 @@ from collections import Counter
 import can
 import pytest
 
-from hil.fuzz import CLASSICAL_SIZES, FD_SIZES, Category, Fuzzed, random_frames
 from hil.protocol.codec import Decoded, Protocol, Reason, Rejected
+from hil.protocol.fuzz import CLASSICAL_SIZES, FD_SIZES, Category, Fuzzed, random_frames
 from hil.protocol.layout import CRC_SIGNAL, MessageLayout
 
 N = 100_000

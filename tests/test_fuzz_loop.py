@@ -9,9 +9,9 @@ import can
 import numpy as np
 import pytest
 
-from hil.fuzz import Category, random_frames
-from hil.lockstep import LoopConfig, RunResult, run_lockstep
 from hil.protocol.codec import Decoded, Protocol
+from hil.protocol.fuzz import Category, random_frames
+from hil.runs.lockstep import LoopConfig, RunResult, run_lockstep
 
 N_FRAMES = 100_000
 DURATION_S = 0.3

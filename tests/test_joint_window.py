@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 from hil.controllers.base import Desired
-from hil.joint_window import KEEP_BLOCKS, JointWindow, TabledRows
-from hil.platform.kinematics import Kinematics
-from hil.platform.params import PlatformParams
-from hil.trajectory import (
+from hil.node.joint_window import KEEP_BLOCKS, JointWindow, TabledRows
+from hil.node.trajectory import (
     HoldTrajectory,
     JointTrajectory,
     TrajectoryError,
     paper_trajectory,
 )
+from hil.platform.kinematics import Kinematics
+from hil.platform.params import PlatformParams
 
 
 @pytest.fixture()

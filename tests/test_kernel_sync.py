@@ -1,4 +1,5 @@
-"""hil/kernel_sync.py off SocketCAN: python-can would run a Python thread; refused, nothing sent.
+"""hil/bus/kernel_sync.py off SocketCAN: python-can would run a Python thread; refused, nothing
+sent.
 (The kernel's own task is tested in tests/socketcan/test_kernel_sync.py.)"""
 
 from __future__ import annotations
@@ -8,10 +9,10 @@ import uuid
 import can
 import pytest
 
+from hil.bus.kernel_sync import start_kernel_sync
 from hil.errors import KernelSyncError
-from hil.kernel_sync import start_kernel_sync
+from hil.node.transmit import GuardedBus
 from hil.protocol.codec import Protocol
-from hil.transmit import GuardedBus
 
 PROTOCOL = Protocol.load()
 

@@ -14,7 +14,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 CONTROLLER_SIDE = (
-    "hil.controller_node",
+    "hil.node.controller_node",
     "hil.controllers",
     "hil.controllers.base",
     "hil.controllers.fafs",
@@ -22,12 +22,12 @@ CONTROLLER_SIDE = (
     "hil.controllers.ccc",
     "hil.controllers.regressor",
     "hil.controllers.adaptive_sync",
-    "hil.trajectory",
-    "hil.joint_window",
-    "hil.monitor",
-    "hil.lifecycle",
-    "hil.safe_stop",
-    "hil.transmit",
+    "hil.node.trajectory",
+    "hil.node.joint_window",
+    "hil.node.monitor",
+    "hil.node.lifecycle",
+    "hil.node.safe_stop",
+    "hil.node.transmit",
     "hil.platform",
     "hil.platform.params",
     "hil.platform.kinematics",
@@ -69,7 +69,7 @@ from hil.controllers import controller_names, make_leg_units
 from hil.platform.dynamics import Dynamics
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import load_params
-from hil.trajectory import paper_trajectory
+from hil.node.trajectory import paper_trajectory
 
 params = load_params()
 kin = Kinematics(params.base_joints_m, params.top_joints_m)
@@ -163,29 +163,44 @@ def test_emulator_sources_name_only_the_shared_layers_of_hil() -> None:
     assert bad == {}
 
 
+# The wings of hil/ that compose both sides: only these (and the command line) may name the
+# emulator (README "Layout").
+COMPOSING = ("hil/runs/", "hil/cli.py")
+
+
+def _hil_sources() -> list[Path]:
+    return sorted(p for p in (ROOT / "hil").rglob("*.py") if "__pycache__" not in p.parts)
+
+
 def test_controller_sources_never_name_the_emulator() -> None:
-    """Local and ``TYPE_CHECKING`` imports too, in every controller-side and shared module."""
-    files = [
-        ROOT / "hil" / "controller_node.py",
-        ROOT / "hil" / "trajectory.py",
-        ROOT / "hil" / "joint_window.py",
-        ROOT / "hil" / "monitor.py",
-        ROOT / "hil" / "lifecycle.py",
-        ROOT / "hil" / "safe_stop.py",
-        ROOT / "hil" / "transmit.py",
-        ROOT / "hil" / "schema.py",
-        ROOT / "hil" / "errors.py",
-        *sorted((ROOT / "hil" / "controllers").glob("*.py")),
-        *sorted((ROOT / "hil" / "platform").glob("*.py")),
-        *sorted((ROOT / "hil" / "protocol").glob("*.py")),
-    ]
-    bad = {
-        str(path.relative_to(ROOT)): sorted(
-            n for n in _imports(path) if n.split(".")[0] == "plant_emulator"
-        )
-        for path in files
+    """Local and ``TYPE_CHECKING`` imports too, in every module of ``hil`` outside the
+    composing wings: node, controllers, platform, protocol, bus, logs, analysis and the shared
+    modules."""
+    bad = {}
+    for path in _hil_sources():
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith(COMPOSING):
+            continue
+        names = sorted(n for n in _imports(path) if n.split(".")[0] == "plant_emulator")
+        if names:
+            bad[rel] = names
+    assert bad == {}
+    # The rule covers the controller node and every law: a moved file cannot fall outside it.
+    checked = {p.relative_to(ROOT).as_posix() for p in _hil_sources()}
+    assert "hil/node/controller_node.py" in checked
+    assert "hil/controllers/fafs.py" in checked
+
+
+def test_the_composing_wings_are_the_ones_that_name_the_emulator() -> None:
+    """The exemption is not wider than needed: the lock-step runner does import the emulator
+    (otherwise the rule above would pass on an empty exemption list by luck)."""
+    runs = {
+        p.relative_to(ROOT).as_posix()
+        for p in _hil_sources()
+        if p.relative_to(ROOT).as_posix().startswith(COMPOSING)
+        and any(n.split(".")[0] == "plant_emulator" for n in _imports(p))
     }
-    assert {k: v for k, v in bad.items() if v} == {}
+    assert "hil/runs/lockstep.py" in runs
 
 
 def _runtime_imports(path: Path) -> set[str]:

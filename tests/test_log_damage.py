@@ -19,8 +19,8 @@ import can
 import pytest
 
 from hil.cli import EXIT_OK, EXIT_PROBLEM, main
-from hil.lockstep import LoopConfig, run_lockstep
-from hil.replay import read_log
+from hil.logs.replay import read_log
+from hil.runs.lockstep import LoopConfig, run_lockstep
 from tests import mcap_files as mf
 
 

@@ -14,9 +14,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from hil.log_verify import LogDamage, VerifyingReader
-from hil.record import McapRecorder
-from hil.replay import read_log
+from hil.logs.log_verify import LogDamage, VerifyingReader
+from hil.logs.record import McapRecorder
+from hil.logs.replay import read_log
 from tests import mcap_files as mf
 
 COMMITTED_LOG = Path(__file__).parent / "data" / "demo-fafs-0.2s.mcap"

@@ -10,7 +10,7 @@ import can
 import numpy as np
 import pytest
 
-from hil.lockstep import FrameDropper, LoopConfig, RunResult, run_lockstep
+from hil.runs.lockstep import FrameDropper, LoopConfig, RunResult, run_lockstep
 
 SHORT_S = 6.0
 LONG_S = 3600.0  # an hour of trajectory; the run is stopped after MARKS[-1] cycles

@@ -8,8 +8,9 @@ import math
 import pytest
 
 from hil.errors import ConfigError
-from hil.lifecycle import Lifecycle, Phase
-from hil.monitor import Monitor
+from hil.node.lifecycle import Lifecycle, Phase
+from hil.node.monitor import Monitor
+from hil.node.safe_stop import Ramp, load_config
 from hil.protocol.cia402 import (
     CONTROLWORD,
     TRANSITIONS,
@@ -20,7 +21,6 @@ from hil.protocol.cia402 import (
     state_from_statusword,
     statusword,
 )
-from hil.safe_stop import Ramp, load_config
 from hil.schema import Field, validate
 
 PERIOD_S = 0.001

@@ -11,12 +11,12 @@ from typing import Any
 import can
 import pytest
 
-from hil.lockstep import BusConfig, LoopConfig, run_lockstep
-from hil.monitor import SCHEMA as MONITOR_SCHEMA
-from hil.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
+from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.node.trajectory import HoldTrajectory, paper_trajectory
 from hil.protocol.codec import Protocol
 from hil.protocol.sync import SYNC_COUNTER_OVERFLOW
-from hil.trajectory import HoldTrajectory, paper_trajectory
+from hil.runs.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.runs.processes import LockstepTimeoutError, ProcessStats, run_controller, serve_emulator
 
 DURATION_S = 0.25
 NMT_ID = Protocol.load().message("NMT").frame_id

@@ -1,4 +1,4 @@
-"""The realtime building blocks (hil.realtime, hil.rt_stats, the log's writer process, the
+"""The realtime building blocks (hil.runs.realtime, hil.runs.rt_stats, the log's writer process, the
 emulator's integration in slack) and ``hil demo --realtime``.
 
 Nothing here checks that this machine holds a rate: wall-clock tests check that the
@@ -22,22 +22,22 @@ import can
 import numpy as np
 import pytest
 
-import hil.lockstep as lockstep
+import hil.runs.lockstep as lockstep
 from hil.errors import ConfigError
-from hil.lockstep import BusConfig, LoopConfig, run_lockstep
-from hil.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.logs.record import FrameRecorder, McapRecorder
+from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
+from hil.logs.replay import read_log
+from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.protocol.codec import Protocol
-from hil.realtime import (
+from hil.runs.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.runs.realtime import (
     GcControl,
     MinuteWindows,
     RealtimeOptions,
     parse_cpu_list,
     prepare_process,
 )
-from hil.record import FrameRecorder, McapRecorder
-from hil.record_process import ProcessFrameRecorder, RecordingProcess
-from hil.replay import read_log
-from hil.rt_stats import Histogram, LatencyProbe, latency_histograms
+from hil.runs.rt_stats import Histogram, LatencyProbe, latency_histograms
 
 ROOT = Path(__file__).resolve().parents[1]
 MONITOR_CHECKS = set(MONITOR_SCHEMA)
@@ -231,7 +231,7 @@ def test_a_killed_recording_process_leaves_a_readable_log(tmp_path: Path) -> Non
 import os, signal
 from pathlib import Path
 from hil.protocol.codec import Protocol
-from hil.record_process import ProcessFrameRecorder, RecordingProcess
+from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
 from tests.test_realtime import _frames
 w = RecordingProcess(Path({str(path)!r}), metadata={{"run": "x"}}, dbc_text="", dbc_path=None,
                      bus_name="virtual")
@@ -307,7 +307,7 @@ def test_the_cpu_latency_request_is_written_held_and_refused_in_one_line(
 ) -> None:
     import struct
 
-    import hil.realtime as realtime
+    import hil.runs.realtime as realtime
 
     monkeypatch.setattr(realtime, "_qos_fds", [])
     monkeypatch.setattr(realtime, "CPU_DMA_LATENCY", str(tmp_path / "missing" / "qos"))
@@ -333,7 +333,7 @@ def test_the_cpu_latency_request_is_written_held_and_refused_in_one_line(
 def test_the_warm_up_rehearses_any_valid_run(rate_hz: float, duration_s: float) -> None:
     """The rehearsal is at least one control cycle and at most the run: at 5 Hz (the SocketCAN
     tier's rate) its 0.15 s would be under one period, a configuration refused at build."""
-    from hil.realtime import warm_up
+    from hil.runs.realtime import warm_up
 
     assert warm_up(LoopConfig(rate_hz=rate_hz, duration_s=duration_s, controller="pid")) > 0
 
@@ -441,7 +441,7 @@ def _emulator_thread(cfg: LoopConfig) -> tuple[Any, list[BaseException]]:
     """`serve_emulator(cfg, realtime=True)` in a started thread; its exception, if any."""
     import threading
 
-    from hil.processes import serve_emulator
+    from hil.runs.processes import serve_emulator
 
     errors: list[BaseException] = []
 
@@ -460,7 +460,7 @@ def test_the_realtime_master_writes_its_log_in_slack(tmp_path: Path) -> None:
     """`hil run --realtime --record` + `hil emulate --realtime` (threads, one virtual channel):
     every frame the master saw is in its log, whatever the load did to the cycles."""
 
-    from hil.processes import run_controller
+    from hil.runs.processes import run_controller
 
     channel = f"rt-rec-{uuid.uuid4().hex}"
     cfg = LoopConfig(
@@ -486,8 +486,8 @@ def test_own_unit_frames_skipped_by_this_node_are_not_counter_jumps() -> None:
     """A node that sends no unit frame in a cycle (a deadline, a law that gave no force) sees
     the gap in its own frames coming back; that is not a frame lost on the bus. Its own frame
     replayed is still refused, and the same gap in a frame of another process's leg counts."""
-    from hil.controller_node import ControllerNode
     from hil.controllers.base import make_leg_units
+    from hil.node.controller_node import ControllerNode
 
     setup = lockstep.prepare(LoopConfig(duration_s=0.01))
     units = make_leg_units("fafs", {}, period_s=setup.period_s)
@@ -527,7 +527,7 @@ def test_own_unit_frames_skipped_by_this_node_are_not_counter_jumps() -> None:
 
 
 def test_the_pair_bus_carries_frames_both_ways_and_goes_quiet_when_alone() -> None:
-    from hil.pair_bus import register, socket_pair
+    from hil.bus.pair_bus import register, socket_pair
 
     a, b = socket_pair()
     register("pair-a", a)
@@ -583,10 +583,10 @@ def test_the_kernel_sync_master_starts_each_cycle_on_the_sync_it_hears(
     import threading
     import time
 
-    import hil.kernel_sync as kernel_sync
-    import hil.processes as processes
-    from hil.processes import run_controller
+    import hil.bus.kernel_sync as kernel_sync
+    import hil.runs.processes as processes
     from hil.protocol.sync import sync_sequence
+    from hil.runs.processes import run_controller
 
     class FakeKernel:
         def __init__(self, bus: Any, protocol: Protocol, fd: bool, period_s: float) -> None:

@@ -20,11 +20,11 @@ import can
 from mcap.reader import make_reader
 
 from hil.cli import EXIT_SIGTERM
-from hil.controller_node import NMT_STOP
-from hil.lockstep import BusConfig, LoopConfig, run_lockstep
-from hil.processes import ProcessStats, run_controller, serve_emulator
+from hil.logs.replay import read_log
+from hil.node.controller_node import NMT_STOP
 from hil.protocol.codec import Protocol
-from hil.replay import read_log
+from hil.runs.lockstep import BusConfig, LoopConfig, run_lockstep
+from hil.runs.processes import ProcessStats, run_controller, serve_emulator
 
 DURATION_S = 0.1
 ROOT = Path(__file__).resolve().parents[1]

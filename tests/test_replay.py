@@ -13,12 +13,8 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.cli import EXIT_OK, EXIT_PROBLEM, EXIT_USAGE, main
-from hil.controller_node import NMT_STOP
-from hil.lockstep import LoopConfig, run_lockstep
-from hil.protocol.cia402 import CONTROLWORD, Command
-from hil.protocol.codec import Protocol
-from hil.record import McapRecorder
-from hil.replay import (
+from hil.logs.record import McapRecorder
+from hil.logs.replay import (
     DbcMismatchError,
     LogContents,
     check_dbc,
@@ -26,6 +22,10 @@ from hil.replay import (
     read_log,
     replay_against_controller,
 )
+from hil.node.controller_node import NMT_STOP
+from hil.protocol.cia402 import CONTROLWORD, Command
+from hil.protocol.codec import Protocol
+from hil.runs.lockstep import LoopConfig, run_lockstep
 
 DATA = Path(__file__).parent / "data"
 COMMITTED_LOG = DATA / "demo-fafs-0.2s.mcap"  # hil demo --duration-s 0.2 (fafs, fd-1M-8M)
@@ -553,7 +553,7 @@ def test_replay_onto_a_real_interface_needs_arm(capsys: pytest.CaptureFixture[st
 
 def test_replay_onto_bus_keeps_the_logged_timing_scaled() -> None:
     """The schedule, with a fake clock (no wall time): frame i waits until (t_i - t_0)/speed."""
-    from hil.replay import replay_onto_bus
+    from hil.logs.replay import replay_onto_bus
 
     frames = [("b", can.Message(timestamp=10.0 + 0.5 * i, arbitration_id=i)) for i in range(4)]
     now = [0.0]

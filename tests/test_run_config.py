@@ -1,4 +1,4 @@
-"""The run's configuration is checked whole before anything is created (hil/run_config.py).
+"""The run's configuration is checked whole before anything is created (hil/runs/run_config.py).
 
 The run's own numbers (``--duration-s``, ``--rate-hz``, ``--substeps``, ``--blend-s``, the
 frame-loss experiment), the rules across the files (DBC, stroke, monitor), and the commands: a
@@ -17,10 +17,10 @@ import pytest
 
 from hil.cli import main
 from hil.errors import ConfigError
-from hil.lockstep import LoopConfig, prepare
 from hil.platform.errors import ParameterError
 from hil.platform.params import default_params_path
-from hil.run_config import FIELDS, MAX_RUN_CYCLES
+from hil.runs.lockstep import LoopConfig, prepare
+from hil.runs.run_config import FIELDS, MAX_RUN_CYCLES
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS_TEXT = default_params_path().read_text(encoding="utf-8")

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from hil.controllers.fafs import FafsUnit
-from hil.lockstep import LoopConfig, RunResult, run_lockstep
-from hil.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.logs.replay import read_log
+from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
 from hil.protocol.cia402 import EmcyCode, State, state_from_statusword
 from hil.protocol.codec import default_dbc_path
-from hil.replay import read_log
+from hil.runs.lockstep import LoopConfig, RunResult, run_lockstep
 from hil.schema import validate
 
 C = 200  # SYNC cycle at which each fault starts (trajectory step C - 3)

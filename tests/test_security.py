@@ -28,9 +28,9 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.fuzz import CLASSICAL_SIZES, FD_SIZES
 from hil.protocol.codec import Decoded, Protocol, Reason, Rejected
 from hil.protocol.e2e import STALE_WINDOW
+from hil.protocol.fuzz import CLASSICAL_SIZES, FD_SIZES
 from hil.protocol.layout import MessageLayout
 
 PROTOCOL = Protocol.load()
@@ -208,7 +208,7 @@ def test_wrong_length_format_or_kind_is_rejected(layout: MessageLayout) -> None:
 _LOOP = textwrap.dedent(
     """
     import sys
-    from hil.lockstep import LoopConfig, run_lockstep
+    from hil.runs.lockstep import LoopConfig, run_lockstep
 
     def pause(label):
         print(label, flush=True)

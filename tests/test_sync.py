@@ -11,7 +11,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hil.errors import ProtocolError
-from hil.lockstep import LoopConfig, make_controller, prepare
 from hil.protocol.codec import Decoded, Protocol, Reason, Rejected, default_dbc_path
 from hil.protocol.sync import (
     MAX_FORWARD,
@@ -24,6 +23,7 @@ from hil.protocol.sync import (
     sync_sequence,
     unwrap,
 )
+from hil.runs.lockstep import LoopConfig, make_controller, prepare
 
 PROTOCOL = Protocol.load()
 

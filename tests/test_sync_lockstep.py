@@ -9,10 +9,10 @@ from typing import Any
 
 import pytest
 
-from hil.lockstep import LoopConfig, RunResult, run_lockstep
 from hil.protocol.cia402 import EmcyCode
 from hil.protocol.codec import Protocol
 from hil.protocol.sync import SYNC_COUNTER_OVERFLOW
+from hil.runs.lockstep import LoopConfig, RunResult, run_lockstep
 
 PROTOCOL = Protocol.load()
 SYNC_IDS = {PROTOCOL.message(name).frame_id for name in ("SYNC", "SYNC_FD")}

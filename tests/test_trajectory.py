@@ -7,9 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.platform.kinematics import Kinematics
-from hil.platform.params import PlatformParams
-from hil.trajectory import (
+from hil.node.trajectory import (
     HoldTrajectory,
     JointTrajectory,
     PiecewiseLinearTrajectory,
@@ -19,6 +17,8 @@ from hil.trajectory import (
     load_csv_trajectory,
     paper_trajectory,
 )
+from hil.platform.kinematics import Kinematics
+from hil.platform.params import PlatformParams
 
 CORNERS_S = (1.0, 2.0, 3.0, 4.0, 5.0)
 

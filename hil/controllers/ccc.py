@@ -47,8 +47,8 @@ from hil.controllers.base import ControllerConfigError, LegUnit, build_config, c
 from hil.controllers.fafs import FafsConfig, FafsUnit
 
 if TYPE_CHECKING:
+    from hil.node.trajectory import WorkspaceTrajectory
     from hil.platform.params import PlatformParams
-    from hil.trajectory import WorkspaceTrajectory
 
 NAME = "ccc"
 BOUNDS_STEP_S = 0.01
@@ -163,10 +163,10 @@ def condition_bounds(
     """Bounds of (1)-(2) from the emulator's true model along ``trajectory`` (default: the
     paper's, 50 ms blends). ``C_i = dM_i/dt / 2`` by a central difference of ``M_i`` along the
     desired pose rate (exact local derivative, no time sampling)."""
+    from hil.node.trajectory import paper_trajectory
     from hil.platform.dynamics import Dynamics
     from hil.platform.kinematics import Kinematics
     from hil.platform.params import load_params
-    from hil.trajectory import paper_trajectory
 
     p = params if params is not None else load_params()
     path = trajectory if trajectory is not None else paper_trajectory(blend_s=0.05)

@@ -4,6 +4,6 @@ with and the emulator integrates (:mod:`hil.platform.dynamics`), and their error
 (:mod:`hil.platform.errors`).
 
 Layering: this package imports nothing of :mod:`plant_emulator` and nothing of the controller
-side; both the controller (``hil.controller_node``, ``hil.controllers``, ``hil.trajectory``)
-and the emulator (``plant_emulator``) import it (``tests/test_layers.py`` checks it).
+side; both the controller (``hil.node``, ``hil.controllers``) and the emulator
+(``plant_emulator``) import it (``tests/test_layers.py`` checks it).
 """

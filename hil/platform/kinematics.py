@@ -153,7 +153,7 @@ class Kinematics:
         same operations in the same order: each sample's ``R t_i`` and ``E @ rates`` are the
         same BLAS calls, stacked; ``tests/test_trajectory.py`` checks it), for about 1-2 us per
         sample instead of about 90 us: what lets a joint trajectory be evaluated in blocks
-        during the run (:mod:`hil.joint_window`) instead of tabled for the whole run.
+        during the run (:mod:`hil.node.joint_window`) instead of tabled for the whole run.
         """
         p = np.asarray(poses, dtype=float).reshape(-1, 6)
         pd = np.asarray(pose_rates, dtype=float).reshape(-1, 6)

@@ -6,7 +6,7 @@ synchronous counter with overflow value 240 (object 0x1019): the SYNC of control
 ``k mod 240 + 1``. Its alive counter is ``k mod 16`` and 240 is a multiple of 16, so the whole
 frame (counter, alive counter, CRC) repeats with period 240: there are exactly 240 distinct SYNC
 frames, :func:`sync_sequence`, which the kernel's broadcast manager can cycle through
-(:mod:`hil.kernel_sync`; it holds at most 256 frames).
+(:mod:`hil.bus.kernel_sync`; it holds at most 256 frames).
 
 Every receiver reconstructs the unwrapped cycle by counting wraps (:class:`CycleUnwrapper`, or
 :func:`unwrap` against the receiver's own idea of the cycle): a counter up to half the overflow

@@ -1,4 +1,4 @@
-"""The SYNC from the kernel's broadcast manager (hil/kernel_sync.py) on real vcan: the frames
+"""The SYNC from the kernel's broadcast manager (hil/bus/kernel_sync.py) on real vcan: the frames
 the BCM task sends, captured by a raw socket, are the Python master's SYNCs byte for byte
 (``protocol.encode_sync(k)`` in order) over more than two wraps of the CiA 301 counter. The
 period is measured from kernel timestamps and printed; only consistency is asserted."""
@@ -15,7 +15,7 @@ import can
 import pytest
 from can.interfaces.socketcan import CyclicSendTask
 
-from hil.kernel_sync import start_kernel_sync
+from hil.bus.kernel_sync import start_kernel_sync
 from hil.protocol.codec import Protocol
 from hil.protocol.sync import SYNC_COUNTER_OVERFLOW, CycleUnwrapper
 from tests.socketcan.support import recv_n

@@ -20,16 +20,16 @@ from typing import Any
 import can
 import pytest
 
-from hil.controller_node import ControllerNode
 from hil.errors import HilError
-from hil.lockstep import BusConfig, LoopConfig, make_controller, prepare, run_lockstep
-from hil.monitor import SCHEMA as MONITOR_SCHEMA
-from hil.processes import ProcessStats, run_controller, serve_emulator
+from hil.node.controller_node import ControllerNode
+from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
+from hil.node.trajectory import HoldTrajectory, paper_trajectory
+from hil.node.transmit import GuardedBus, TransmitError
 from hil.protocol.codec import Protocol
 from hil.protocol.sync import CycleUnwrapper
-from hil.realtime import RealtimeOptions
-from hil.trajectory import HoldTrajectory, paper_trajectory
-from hil.transmit import GuardedBus, TransmitError
+from hil.runs.lockstep import BusConfig, LoopConfig, make_controller, prepare, run_lockstep
+from hil.runs.processes import ProcessStats, run_controller, serve_emulator
+from hil.runs.realtime import RealtimeOptions
 
 DURATION_S = 0.1  # 100 lock-step cycles: the guest runs Python about 13x slower
 TIMEOUT_S = 300.0  # only a failure waits this long
@@ -361,7 +361,7 @@ def test_replay_of_a_log_onto_vcan_puts_every_frame_back_in_order(vcan_channel: 
     from pathlib import Path
 
     from hil.cli import main
-    from hil.replay import read_log
+    from hil.logs.replay import read_log
 
     log = Path(__file__).resolve().parents[1] / "data" / "demo-fafs-0.2s.mcap"
     logged = [m for _, m in read_log(log).frames if not m.is_error_frame]

@@ -1,6 +1,6 @@
 """A run's configuration, checked whole before anything is created.
 
-:func:`check_loop_config` validates a :class:`hil.lockstep.LoopConfig`: its own numbers (the
+:func:`check_loop_config` validates a :class:`hil.runs.lockstep.LoopConfig`: its own numbers (the
 command-line options ``--duration-s``, ``--rate-hz``, ``--substeps``, ``--blend-s`` map to them),
 every file it names (bus profile, DBC, parameter file), the ``[monitor]``, ``[safe_stop]`` and
 ``[faults]`` tables, the controller's settings, and the rules that tie them together:
@@ -17,8 +17,8 @@ every file it names (bus profile, DBC, parameter file), the ``[monitor]``, ``[sa
   span, ``2 x monitor.stroke.margin_m`` below the stroke span (else no length passes);
 * a ``payload`` fault's resulting mass inside ``platform.mass_kg``'s range.
 
-:class:`~hil.lockstep.LoopConfig` calls it on construction (so ``hil demo`` refuses a bad
-configuration before it creates its output directory) and :func:`hil.lockstep.prepare` again
+:class:`~hil.runs.lockstep.LoopConfig` calls it on construction (so ``hil demo`` refuses a bad
+configuration before it creates its output directory) and :func:`hil.runs.lockstep.prepare` again
 (a field may have been changed since). Every refusal is a :class:`~hil.errors.ConfigError` (or
 the plant's ``ParameterError``) naming the field, the value and the limit; the ranges are the
 README's schema tables.
@@ -39,10 +39,10 @@ from hil.protocol.profiles import RANGES as PROFILE_RANGES
 from hil.schema import MAX_DURATION_S, MAX_RUN_CYCLES, Field, show
 
 if TYPE_CHECKING:
-    from hil.lockstep import LoopConfig
     from hil.platform.params import PlatformParams
     from hil.protocol.codec import Protocol
     from hil.protocol.profiles import Profile
+    from hil.runs.lockstep import LoopConfig
 
 MAX_SUBSTEPS = 100
 MAX_SUBSTEP_S = 0.1
@@ -70,7 +70,7 @@ FIELDS: dict[str, Field] = {
     "frame_loss_seed": Field(int, minimum=0, maximum=MAX_SEED, doc="seed of the losses"),
     "kill_controller_at_cycle": Field(int, minimum=0, maximum=MAX_RUN_CYCLES, doc="cycle"),
 }
-"""The plausible range of each number of a :class:`~hil.lockstep.LoopConfig`."""
+"""The plausible range of each number of a :class:`~hil.runs.lockstep.LoopConfig`."""
 
 
 def _fail(field: str, value: object, limit: str) -> ConfigError:
@@ -81,7 +81,7 @@ def _fail(field: str, value: object, limit: str) -> ConfigError:
 
 @dataclass(frozen=True)
 class CheckedConfig:
-    """What the check loaded (and :func:`hil.lockstep.prepare` reuses)."""
+    """What the check loaded (and :func:`hil.runs.lockstep.prepare` reuses)."""
 
     profile: Profile
     protocol: Protocol
@@ -123,12 +123,12 @@ def check_fields(cfg: LoopConfig) -> None:
 def check_loop_config(cfg: LoopConfig) -> CheckedConfig:
     """Validate the whole run configuration (module docstring); returns what it loaded."""
     from hil.controllers.base import MODEL_PARAMS_KEY, is_model_based, make_leg_units
-    from hil.monitor import SCHEMA as MONITOR_SCHEMA
+    from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
+    from hil.node.safe_stop import load_config
     from hil.platform.params import load_params
     from hil.protocol.busload import check_budget
     from hil.protocol.codec import Protocol
     from hil.protocol.profiles import load_profile
-    from hil.safe_stop import load_config
     from hil.schema import validate
     from plant_emulator.faults import FaultPlan, PayloadChange
 
@@ -162,7 +162,7 @@ def check_loop_config(cfg: LoopConfig) -> CheckedConfig:
     params = load_params(cfg.params_path)
     plant_params = None
     if cfg.plant_overrides:
-        from hil.lockstep import overridden_params
+        from hil.runs.lockstep import overridden_params
 
         plant_params = overridden_params(cfg.params_path, cfg.plant_overrides)
     for p in (params,) if plant_params is None else (params, plant_params):

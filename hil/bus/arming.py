@@ -34,8 +34,8 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
-import hil.bus
-from hil.bus import (
+import hil.bus.opener
+from hil.bus.opener import (
     socketcan_device_problem,
     unknown_interface,
     where,
@@ -119,14 +119,14 @@ def check_arming(
     channel without a network device or one that is not CAN -- is refused armed or not, and
     the message says so without advising :data:`ARM_OPTION`: arming cannot fix a typo.
     The sources of facts about a SocketCAN channel are parameters, so that tests pass a fake
-    tree and fake lookups: ``sysfs_root`` (default :data:`hil.bus.SYSFS_ROOT`), ``link_kind``
+    tree and fake lookups: ``sysfs_root`` (default :data:`hil.bus.opener.SYSFS_ROOT`), ``link_kind``
     (channel -> link kind or ``None``) and ``kernel_problem`` (why the kernel has no
-    SocketCAN, or ``None``; default :func:`hil.bus.socketcan_kernel_problem`). ``risk``: what
+    SocketCAN, or ``None``; default :func:`hil.bus.opener.socketcan_kernel_problem`). ``risk``: what
     the refusal of a real bus says would happen on it.
     """
     if interface in VIRTUAL_INTERFACES:
         return
-    root = Path(hil.bus.SYSFS_ROOT if sysfs_root is None else sysfs_root)
+    root = Path(hil.bus.opener.SYSFS_ROOT if sysfs_root is None else sysfs_root)
     bus = where(interface, channel)
     unknown = unknown_interface(interface, channel)
     if unknown is not None:

@@ -15,7 +15,7 @@ jitter under a name that promises the kernel's timing. So the task's type is che
 a :class:`~hil.errors.KernelSyncError` naming the interface and the fix, before a frame is
 sent (the task is created with ``autostart=False`` and started only once checked).
 
-Frames sent by the kernel do not pass through :class:`hil.transmit.GuardedBus` (no transmit
+Frames sent by the kernel do not pass through :class:`hil.node.transmit.GuardedBus` (no transmit
 policy, no recording tap): record them from the receiving socket.
 """
 
@@ -29,9 +29,9 @@ import can
 from can.interfaces.socketcan import CyclicSendTask
 
 from hil.errors import KernelSyncError
+from hil.node.transmit import GuardedBus
 from hil.protocol.codec import Protocol
 from hil.protocol.sync import SYNC_COUNTER_OVERFLOW, sync_sequence
-from hil.transmit import GuardedBus
 
 BCM_MAX_FRAMES = 256
 """The kernel's broadcast manager cycles through at most this many frames per task."""

@@ -12,7 +12,7 @@ small (``chunk_size``), so a crash loses at most the last chunk; :meth:`close` i
 
 Every CRC MCAP has is written: each chunk's (over its uncompressed records), the data
 section's (the DataEnd record: everything from the file's start, metadata and message indexes
-included) and the summary's (the footer), so that :mod:`hil.log_verify` can check every byte.
+included) and the summary's (the footer), so that :mod:`hil.logs.log_verify` can check every byte.
 Each channel's messages are numbered from 0 (``sequence``) and their log times never go
 backwards: a record is logged at its own time stamp, or at the channel's previous log time
 when its stamp is earlier (a frame received before one the process sent, stamped with the
@@ -202,7 +202,7 @@ TRUTH_UNITS = {"X": "m", "Y": "m", "Z": "m", "alpha": "rad", "beta": "rad", "gam
 
 def record_truth(recorder: Any, t_s: float, pose: Any) -> None:
     """The emulator's ground-truth pose on ``/emulator/truth`` (of a :class:`McapRecorder`, or
-    through a :class:`hil.record_process.RecordingProcess`'s pipe)."""
+    through a :class:`hil.logs.record_process.RecordingProcess`'s pipe)."""
     if not isinstance(recorder, McapRecorder):
         recorder.record_truth(t_s, pose)
         return
@@ -214,7 +214,7 @@ def record_truth(recorder: Any, t_s: float, pose: Any) -> None:
 class FrameRecorder:
     """What a participant process records of its own bus: every frame it receives (``rx``)
     and every frame it sends (``tx``), raw on ``/can/<bus>/frames`` and decoded per message
-    on ``/can/<bus>/<MESSAGE>``. Attached to :class:`hil.transmit.GuardedBus` as its ``tap``.
+    on ``/can/<bus>/<MESSAGE>``. Attached to :class:`hil.node.transmit.GuardedBus` as its ``tap``.
 
     A received frame keeps its bus timestamp; a sent frame is stamped with the wall time
     (``time.time()``) right after the bus accepted it (a frame the drop policy dropped was

@@ -2,7 +2,7 @@
 
 Two modes. **Lock-step** (below). **Realtime** (``realtime=True``): the SYNC master's
 fixed-rate loop, or the SYNC from the kernel on SocketCAN, and the drives' own clock, with the
-process hygiene of :mod:`hil.realtime`; a unit whose feedback or neighbour frames did not
+process hygiene of :mod:`hil.runs.realtime`; a unit whose feedback or neighbour frames did not
 arrive in time sends nothing for that cycle (the drive holds its last command), counted per
 leg.
 
@@ -29,9 +29,13 @@ from typing import Any
 
 import can
 
-from hil.controller_node import ControllerNode, CycleHook
 from hil.errors import RunError
-from hil.lockstep import (
+from hil.logs.record import FrameRecorder, McapRecorder, record_truth
+from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
+from hil.node.controller_node import ControllerNode, CycleHook
+from hil.node.transmit import GuardedBus
+from hil.protocol.cia402 import State
+from hil.runs.lockstep import (
     LoopConfig,
     RunSetup,
     make_controller,
@@ -41,8 +45,7 @@ from hil.lockstep import (
     prepare,
     run_metadata,
 )
-from hil.protocol.cia402 import State
-from hil.realtime import (
+from hil.runs.realtime import (
     GcControl,
     RealtimeOptions,
     kernel_sync_master,
@@ -52,10 +55,7 @@ from hil.realtime import (
     uses_kernel_sync,
     warm_up,
 )
-from hil.record import FrameRecorder, McapRecorder, record_truth
-from hil.record_process import ProcessFrameRecorder, RecordingProcess
-from hil.rt_stats import LatencyProbe, Taps
-from hil.transmit import GuardedBus
+from hil.runs.rt_stats import LatencyProbe, Taps
 from plant_emulator.node import TruthHook
 
 
@@ -93,7 +93,7 @@ def open_recorder(
 ) -> Recorder | None:
     """The recorder of a participant process (``cfg.record_path``; None: no recording), with
     the same ``run`` metadata as a lock-step run's plus ``role``. ``in_process=False`` (the
-    realtime loops): a writer process (:mod:`hil.record_process`). Prints a ready line."""
+    realtime loops): a writer process (:mod:`hil.logs.record_process`). Prints a ready line."""
     if cfg.record_path is None:
         return None
     dbc_text = Path(setup.protocol.source).read_text(encoding="utf-8")
@@ -147,13 +147,13 @@ def serve_emulator(
     every period without one advances the plant itself (``EmulatorNode.idle_period``), so a
     master that dies or stalls trips the drives' SYNC watchdog (fault, brake, EMCY) on time.
     Without it the plant advances only per SYNC (lock-step across processes). ``options``
-    (realtime): the process levers of :mod:`hil.realtime` (default: warm-up, GC control,
+    (realtime): the process levers of :mod:`hil.runs.realtime` (default: warm-up, GC control,
     mlockall where permitted). ``on_truth``: called with the plant's pose at every SYNC (the
     realtime demo's log).
 
     With ``cfg.record_path`` every frame the emulator receives and sends is recorded, with the
     plant's ground-truth pose (``/emulator/truth``) and the run metadata; in a realtime run a
-    writer process writes them (:mod:`hil.record_process`)."""
+    writer process writes them (:mod:`hil.logs.record_process`)."""
     setup = prepare(cfg)
     driven = make_driven_plant(setup, cfg)
     stats = ProcessStats("emulator")
@@ -186,7 +186,7 @@ def serve_emulator(
 
         plan = make_fault_plan(setup, cfg)
         node = make_emulator(setup, driven, on_truth=on_truth, faults=plan)
-        node.defer_advance = realtime and opts.integrate_in_slack  # see hil.realtime
+        node.defer_advance = realtime and opts.integrate_in_slack  # see hil.runs.realtime
         with contextlib.ExitStack() as buses:  # the fault plan's wrapper is shut down too
             raw = buses.enter_context(
                 cfg.bus.open(
@@ -262,7 +262,7 @@ def run_controller(
 ) -> ProcessStats:
     """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC.
 
-    ``options`` (realtime): the process levers of :mod:`hil.realtime` (default: warm-up
+    ``options`` (realtime): the process levers of :mod:`hil.runs.realtime` (default: warm-up
     before the enable handshake, GC control, mlockall where permitted). ``on_command``: the
     node's per-command hook (the realtime demo's log). ``metadata``: extra ``run`` metadata.
     ``before_close``: writes more to the recording before it is closed (the demo's truth).
@@ -270,7 +270,7 @@ def run_controller(
     With ``cfg.record_path`` every frame the process receives (its own come back too:
     ``receive_own_messages``) and every frame it sends is recorded, with the run metadata; in
     a realtime master's run a writer process writes them, handed over once per cycle in the
-    slack (:mod:`hil.record_process`: none is dropped)."""
+    slack (:mod:`hil.logs.record_process`: none is dropped)."""
     setup = prepare(cfg)
     node = make_controller(setup, cfg, legs=legs, sync_master=sync_master, on_command=on_command)
     stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))

@@ -7,7 +7,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.lockstep import (
+from hil.analysis.metrics import PAPER_TABLE2, comparison_markdown, within_factor
+from hil.analysis.plots import write_figures, write_latency_histogram
+from hil.protocol.profiles import Profile
+from hil.runs.lockstep import (
     LoopConfig,
     RunResult,
     build_trajectory,
@@ -17,12 +20,9 @@ from hil.lockstep import (
     prepare,
     run_lockstep,
 )
-from hil.metrics import PAPER_TABLE2, comparison_markdown, within_factor
-from hil.outcome import run_outcome
-from hil.plots import write_figures, write_latency_histogram
-from hil.protocol.profiles import Profile
-from hil.realtime import RealtimeOptions, realtime_summary
-from hil.realtime_run import RealtimeResult, run_realtime
+from hil.runs.outcome import run_outcome
+from hil.runs.realtime import RealtimeOptions, realtime_summary
+from hil.runs.realtime_run import RealtimeResult, run_realtime
 
 TARGET_FACTOR = 2.0
 
@@ -51,14 +51,14 @@ def run_demo(
     emulator: str = "thread",
 ) -> dict[str, Any]:
     """Run, then write results.json, the MCAP log, the figures and a summary; returns them,
-    with the run's :class:`~hil.outcome.Outcome` (``"outcome"``).
+    with the run's :class:`~hil.runs.outcome.Outcome` (``"outcome"``).
 
     A run that does not end normally (a trip, never active) writes what it can: results.json
     holds the rows it reached (none before t = 1 s) and ``"trip"`` (reason, SYNC cycle,
     trajectory time), stats.json the same as ``"outcome"``, the log and the figures up to the
     stop; the caller decides the exit status from ``"outcome"``.
 
-    ``realtime``: run in wall-clock time (:func:`hil.realtime_run.run_realtime`, the emulator
+    ``realtime``: run in wall-clock time (:func:`hil.runs.realtime_run.run_realtime`, the emulator
     in a ``"thread"`` or a child ``"process"``) instead of lock-step; stats.json then holds the
     realtime statistics and ``latency.png`` the cycle latency histograms."""
     profile = _validate(cfg)  # every input, before any output is created

@@ -5,7 +5,7 @@ produced; a check that trips returns a :class:`Trip` and the node applies its re
 
 * ``warn`` -- logged and counted, the run goes on;
 * ``safe_stop`` (the default) -- controlled deceleration to hold, then quick stop and brake
-  (:mod:`hil.safe_stop`);
+  (:mod:`hil.node.safe_stop`);
 * ``quick_stop`` -- quick stop at once: the drives decelerate on their own quick-stop ramp
   and brake (for a control law that can no longer be trusted).
 

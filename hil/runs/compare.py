@@ -15,13 +15,13 @@ gets the same table for conditions the paper's simulation could not show:
 - ``noise.md``: Gaussian measurement noise in the drives, standard deviation = the wire
   resolution (1 um, 10 um/s), seeded;
 - ``loss.md``: one frame in a thousand lost on the bus (seeded; SYNC exempt, see
-  :class:`hil.lockstep.FrameDropper`);
+  :class:`hil.runs.lockstep.FrameDropper`);
 - ``rate.md``: the proposed controller at 1 kHz, 500 Hz and 250 Hz;
 
 and ``results.json`` / ``stats.json`` for all of them. Runs are independent lock-step loops,
 so they can run in worker processes (``jobs``) with identical results.
 
-A run that does not end normally (a monitor trip, never active: :mod:`hil.outcome`) is a result
+A run that does not end normally (a monitor trip, never active: :mod:`hil.runs.outcome`) is a result
 too: it is reported as a row with the trip's reason, SYNC cycle and trajectory time (in
 ``report.md``, the beyond tables and ``results.json``'s ``"trip"``), its figures show it up to
 the stop, and the rest of the comparison completes. Only runs that ended normally enter the
@@ -47,9 +47,13 @@ from typing import Any
 
 import numpy as np
 
+from hil.analysis.metrics import PAPER_TABLE2, ROWS, comparison_markdown, within_factor
 from hil.controllers.base import ControllerConfigError, controller_names
 from hil.errors import ConfigError
-from hil.lockstep import (
+from hil.logs.runlog import RunLog
+from hil.node.monitor import LOSSY_BUS
+from hil.platform.params import PlatformParams, load_params
+from hil.runs.lockstep import (
     BusConfig,
     LoopConfig,
     build_trajectory,
@@ -57,11 +61,7 @@ from hil.lockstep import (
     prepare,
     run_lockstep,
 )
-from hil.metrics import PAPER_TABLE2, ROWS, comparison_markdown, within_factor
-from hil.monitor import LOSSY_BUS
-from hil.outcome import Outcome, run_outcome
-from hil.platform.params import PlatformParams, load_params
-from hil.runlog import RunLog
+from hil.runs.outcome import Outcome, run_outcome
 
 CONTROLLERS: tuple[str, ...] = ("fafs", "as", "ccc", "pid")
 """Compared controllers, in table order: the paper's three (fafs, A-S, PID) and ref. [23]."""
@@ -721,7 +721,7 @@ def write_outputs(
     plots: bool,
     wall_s: float,
 ) -> list[Path]:
-    from hil.plots import write_estimates_figure, write_figures
+    from hil.analysis.plots import write_estimates_figure, write_figures
 
     out_dir.mkdir(parents=True, exist_ok=True)
     files = [

@@ -59,7 +59,7 @@ MAGIC = b"\x89MCAP0\r\n"
 HEAD = struct.Struct("<BQ")  # opcode, length of the body
 MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 OUR_LIBRARY = "stewart-hil"
-"""The header's library of a log :class:`hil.record.McapRecorder` wrote: its sequence numbers
+"""The header's library of a log :class:`hil.logs.record.McapRecorder` wrote: its sequence numbers
 count each channel's messages from 0."""
 
 _NAMES = {op.value: op.name.title().replace("_", "") for op in Opcode}

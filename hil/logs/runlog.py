@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.metrics import table2
+from hil.analysis.metrics import table2
 
 FloatArray = NDArray[np.float64]
 

@@ -2,17 +2,17 @@
 
 A rig may run a trajectory for hours, so no participant tables it for the whole run: a
 :class:`JointWindow` computes ``q^d, q_dot^d, q_ddot^d`` for a block of ``block_steps``
-consecutive trajectory steps at once (:meth:`hil.trajectory.JointTrajectory.evaluate`:
+consecutive trajectory steps at once (:meth:`hil.node.trajectory.JointTrajectory.evaluate`:
 vectorised, bit-identical to one ``sample`` per step, so the frames on the wire are the same
 as with a whole-run table) and keeps only the last ``KEEP_BLOCKS`` blocks. Step k is the time
-``start_s + k * period_s``, exactly as :meth:`hil.trajectory.JointTrajectory.tabulate` has it.
+``start_s + k * period_s``, exactly as :meth:`hil.node.trajectory.JointTrajectory.tabulate` has it.
 
 A block of 128 steps costs about 0.45 ms in all (measured alone; more where another thread
 shares the GIL), which a cycle of a 1 kHz loop cannot absorb on top of its own work. So it is
 built in pieces of at most about 0.15 ms (the workspace samples; the leg kinematics 64 steps
 at a time; the values as floats; the six legs' :class:`Desired` columns 32 steps at a time),
 and the realtime masters call :meth:`ControllerNode.in_slack
-<hil.controller_node.ControllerNode.in_slack>` once the cycle's commands are out, which runs
+<hil.node.controller_node.ControllerNode.in_slack>` once the cycle's commands are out, which runs
 the next block's pieces as long as each one's last measured cost fits in the slack left;
 there are ``block_steps`` cycles to do it in; the lock-step loops call it between two
 cycles, with no limit. What is left of a block when its first step comes is built then (a
@@ -36,7 +36,7 @@ from typing import overload
 import numpy as np
 
 from hil.controllers.base import Desired
-from hil.trajectory import FloatArray, JointTrajectory, Sample, check_stroke
+from hil.node.trajectory import FloatArray, JointTrajectory, Sample, check_stroke
 
 BLOCK_STEPS = 128
 """Trajectory steps per block (about 0.45 ms in all, in pieces)."""

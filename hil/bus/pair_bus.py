@@ -2,7 +2,7 @@
 
 python-can's ``virtual`` bus does not cross processes, and its UDP multicast interface leaves the
 loopback range; SocketCAN vcan needs a kernel with CAN. The realtime demo's emulator child
-process (:func:`hil.realtime_run.run_realtime` with ``emulator="process"``) talks to the
+process (:func:`hil.runs.realtime_run.run_realtime` with ``emulator="process"``) talks to the
 controller over a ``socketpair(AF_UNIX, SOCK_SEQPACKET)``: one datagram per frame (time stamp,
 identifier, flags, payload), message boundaries kept by the kernel, nothing leaves the machine.
 
@@ -12,7 +12,7 @@ returns the process's own frames too (``is_rx`` False); receive filters are appl
 software by :class:`can.BusABC`. When the other process has closed its end, the bus is quiet:
 ``recv`` times out, and a frame sent is heard by nobody (counted in ``unheard``), as on a vcan
 whose other nodes have gone. The socket is handed to :meth:`BusConfig.open
-<hil.lockstep.BusConfig.open>` through :func:`register` under a channel name (interface
+<hil.runs.lockstep.BusConfig.open>` through :func:`register` under a channel name (interface
 ``"socketpair"``).
 """
 
@@ -27,7 +27,7 @@ from typing import Any
 
 import can
 
-from hil.frame_bytes import frame_flags, frame_from
+from hil.protocol.frame_bytes import frame_flags, frame_from
 
 _HEAD = struct.Struct("<dIB")  # time stamp, identifier, flags; the payload follows
 _PAIRS: dict[str, socket.socket] = {}

@@ -30,7 +30,7 @@ its DBC range: that residual rate is the limit of an 8-bit CRC with a 4-bit coun
 defect. Messages without E2E (NMT, the heartbeats: CANopen protects neither) accept any
 in-range payload.
 
-``python -m hil.fuzz --n 100000 --seed 0`` prints, per category, how many frames a fresh
+``python -m hil.protocol.fuzz --n 100000 --seed 0`` prints, per category, how many frames a fresh
 decoder accepted and why it rejected the others.
 """
 
@@ -275,7 +275,7 @@ def tally(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m hil.fuzz", description="Fuzz a fresh decoder with a seeded corpus."
+        prog="python -m hil.protocol.fuzz", description="Fuzz a fresh decoder with a seeded corpus."
     )
     parser.add_argument("--n", type=int, default=100_000, help="frames (default 100000)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -2,7 +2,7 @@
 
 Every command that closes the loop (``hil demo``, ``hil run``, ``hil compare``, the realtime
 demo) reads its run's end from the same statistics -- the controller's final ``phase``, its
-``active_cycle`` and its ``lifecycle`` transitions (:mod:`hil.lifecycle`) -- with
+``active_cycle`` and its ``lifecycle`` transitions (:mod:`hil.node.lifecycle`) -- with
 :func:`run_outcome`, and exits 1 when it is not a normal end. A normal end is the phase
 ``inactive`` after the controller went active (the end-of-run stop complete, or the run ended
 without it: ``--no-stop-at-end``). Anything else is a failure whose reason is the first trip

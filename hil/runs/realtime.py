@@ -16,7 +16,7 @@ closed with the node's deadline hook.
 
 **Slack work.** Once the cycle's commands are out, the time left until the next deadline is
 slack: the loop handles what is queued on its bus, hands the cycle's frames to the MCAP writer
-process (:class:`hil.record_process.ProcessFrameRecorder`, one non-blocking pipe write) and
+process (:class:`hil.logs.record_process.ProcessFrameRecorder`, one non-blocking pipe write) and
 runs the young generations of the garbage collector, never closer than ``SLACK_MARGIN_S`` to
 the next SYNC.
 
@@ -50,10 +50,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from hil.controller_node import ControllerNode
 from hil.errors import ConfigError
-from hil.record_process import ProcessFrameRecorder
-from hil.rt_stats import Histogram, LatencyProbe
+from hil.logs.record_process import ProcessFrameRecorder
+from hil.node.controller_node import ControllerNode
+from hil.runs.rt_stats import Histogram, LatencyProbe
 
 SLACK_MARGIN_S = 0.00025
 """Slack work stops this long before the next SYNC is due."""
@@ -273,7 +273,7 @@ class MinuteWindows:
     one histogram for the first minute, and a ring of ``parts`` histograms of a
     ``minute_s / parts`` slice each, the oldest replaced as the run goes on (so "the last
     minute" is the last ``parts - 1`` slices and the current one: 50-60 s with the defaults).
-    What a soak run compares (hil/realtime.py statistics, ``make bench-soak``)."""
+    What a soak run compares (hil/runs/realtime.py statistics, ``make bench-soak``)."""
 
     def __init__(self, period_s: float, minute_s: float = 60.0, parts: int = 6) -> None:
         self.parts = parts
@@ -503,15 +503,15 @@ def kernel_sync_master(
     recorder: ProcessFrameRecorder | None = None,
     gc_control: GcControl | None = None,
 ) -> dict[str, Any]:
-    """The SYNC from the kernel (:func:`hil.kernel_sync.start_kernel_sync`): SocketCAN's
+    """The SYNC from the kernel (:func:`hil.bus.kernel_sync.start_kernel_sync`): SocketCAN's
     broadcast manager sends the precomputed SYNC sequence on its own timer, and the master
     starts each cycle on its SYNC received back from the bus (the cycle number from the CiA 301
     counter, unwrapped). The statistics are those of :func:`realtime_master`, with the SYNC's
     times the kernel's receive time stamps: the interval jitter is the kernel's; the lateness
     is how long after its SYNC the master began the cycle; a cycle begun a period or more late
     is an overrun (counted; the drives had the SYNC on time and wait for the command)."""
+    from hil.bus.kernel_sync import start_kernel_sync
     from hil.errors import RunError
-    from hil.kernel_sync import start_kernel_sync
     from hil.protocol.sync import CycleUnwrapper
 
     sync_id = node.sync_frame_id
@@ -625,11 +625,11 @@ def serve_realtime(
 ) -> dict[str, Any]:
     """The drives' own clock: a period after the last SYNC (or idle period) without a new
     SYNC, run one idle period. Ends at the NMT stop, or with
-    :class:`hil.processes.LockstepTimeoutError` after ``timeout_s`` without a frame.
+    :class:`hil.runs.processes.LockstepTimeoutError` after ``timeout_s`` without a frame.
 
     Returns the emulator's realtime statistics: compute per SYNC (the node's handling of the
     SYNC: drives, feedback, plant advance) and per frame, idle periods."""
-    from hil.processes import LockstepTimeoutError
+    from hil.runs.processes import LockstepTimeoutError
 
     set_timer_slack()
     per_sync = Histogram()  # the SYNC's handling: drives, watchdogs, feedback
@@ -688,8 +688,8 @@ def warm_up(cfg: Any, *, duration_s: float = 0.15) -> float:
     and the fault reaction) runs before the real run's first SYNC. Returns the wall time, s."""
     from dataclasses import replace
 
-    from hil.lockstep import BusConfig, run_lockstep
     from hil.protocol.profiles import load_profile
+    from hil.runs.lockstep import BusConfig, run_lockstep
 
     t = time.perf_counter()
     rate = cfg.rate_hz if cfg.rate_hz is not None else load_profile(cfg.profile).rate_hz

@@ -63,7 +63,7 @@ class GuardedBus:
         self.sent = 0
         self.retried = 0
         self.dropped: Counter[int] = Counter()
-        self.tap = tap  # e.g. hil.record.FrameRecorder: sees every frame sent and received
+        self.tap = tap  # e.g. hil.logs.record.FrameRecorder: sees every frame sent and received
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self.bus.recv(timeout)

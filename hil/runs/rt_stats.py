@@ -8,7 +8,7 @@ A realtime run may last hours, so nothing here grows with the run length:
   width (5 us by default); values beyond ``max_us`` are counted in the overflow bin and the
   percentile then reports the exact maximum.
 * :class:`LatencyProbe` watches the frames a controller node sends and receives (it is a
-  :data:`hil.transmit.Tap`) and, per cycle, measures from the bus time stamps: SYNC to each
+  :data:`hil.node.transmit.Tap`) and, per cycle, measures from the bus time stamps: SYNC to each
   leg's feedback, each leg's feedback to its command, and SYNC to the last command of the
   cycle. Received frames carry the bus's time stamp (the kernel's on SocketCAN, the sender's
   ``time.time()`` on python-can's virtual bus opened without ``preserve_timestamps``); a frame

@@ -25,7 +25,7 @@ for every leg (the force of the previous cycle's UNIT/COMMAND frame as the bus c
 ``None`` if not seen) and ``unit.observe(leg, measurement, desired)`` for each other leg, then
 ``prepare`` as for any unit. Other units are unaffected.
 
-Lifecycle (:mod:`hil.lifecycle`) and monitoring (:mod:`hil.monitor`): the node starts
+Lifecycle (:mod:`hil.node.lifecycle`) and monitoring (:mod:`hil.node.monitor`): the node starts
 INACTIVE and runs the CiA 402 enable handshake over the command frames (force 0): each drive
 is brought to *switched on*; only when every drive of the node is switched on does the node
 send *enable operation* to all of them at once, so they reach operation enabled at the same
@@ -33,7 +33,7 @@ SYNC and no leg is ever left enabled with a zero force. At the cycle where every
 operation enabled the node goes ACTIVE and the trajectory starts (its index is the cycle
 minus that activation cycle). A force other than 0 goes only to a drive whose feedback of the
 cycle reported operation enabled. Each cycle the monitor checks feedback, the law and the
-decoder's counts; a trip with reaction ``safe_stop`` starts :mod:`hil.safe_stop` (STOPPING),
+decoder's counts; a trip with reaction ``safe_stop`` starts :mod:`hil.node.safe_stop` (STOPPING),
 ``quick_stop`` sends quick stop at once; when the drives report braked the node is in FAULT
 (after a trip) or INACTIVE (normal end of run, which also runs the safe stop) and
 ``finished`` is True.
@@ -53,9 +53,10 @@ import can
 from hil.bounded_log import BoundedLog
 from hil.controllers.base import Desired, Exchange, LegUnit, Measurement
 from hil.errors import ConfigError
-from hil.joint_window import DesiredRows, LegColumn, TabledRows
-from hil.lifecycle import Lifecycle, Phase
-from hil.monitor import Monitor, Trip
+from hil.node.joint_window import DesiredRows, LegColumn, TabledRows
+from hil.node.lifecycle import Lifecycle, Phase
+from hil.node.monitor import Monitor, Trip
+from hil.node.safe_stop import Ramp, load_config
 from hil.protocol.cia402 import (
     CONTROLWORD,
     ENABLE_SEQUENCE,
@@ -83,7 +84,6 @@ from hil.protocol.codec import (
 from hil.protocol.fastpath import Receiver
 from hil.protocol.layout import COUNTER_SIGNAL
 from hil.protocol.sync import CycleUnwrapper
-from hil.safe_stop import Ramp, load_config
 
 MODE_CST = 10  # CiA 402 cyclic synchronous torque (force) mode
 NMT_START = 0x01
@@ -237,7 +237,7 @@ class ControllerNode:
         self._feedback_all: dict[int, tuple[int, list[LegPort]]] = {}  # fid -> (leg, ports)
         self._exchange: dict[int, tuple[int, list[LegPort]]] = {}  # frame id -> (leg, ports)
         self._commands_seen: dict[int, set[int]] = {}
-        # by trajectory step (hil.joint_window: evaluated in blocks as the run reaches them)
+        # by trajectory step (hil.node.joint_window: evaluated in blocks as the run reaches them)
         self.desired_rows = desired if isinstance(desired, DesiredRows) else TabledRows(desired)
         self.steps = len(self.desired_rows)  # trajectory length, cycles
         fb_pattern = FEEDBACK_FD if fd else FEEDBACK
@@ -470,7 +470,7 @@ class ControllerNode:
 
     def begin_cycle(self, cycle: int) -> None:
         """Master: cycle ``cycle`` begins, its SYNC sent by :meth:`send_sync` or by the kernel
-        (:mod:`hil.kernel_sync`: the master then starts each cycle on its SYNC received)."""
+        (:mod:`hil.bus.kernel_sync`: the master then starts each cycle on its SYNC received)."""
         if not self.sync_master:
             raise ConfigError("send_sync: this controller node is not the SYNC master")
         self._commands_seen.setdefault(cycle, set())
@@ -1187,7 +1187,7 @@ class ControllerNode:
     def in_slack(self, until: float) -> None:
         """Slack work (a realtime master once the cycle's commands are out; a lock-step loop
         between two cycles, ``until`` infinite): the desired trajectory's next block computed
-        ahead (:mod:`hil.joint_window`), in pieces, as far as they fit before ``until``
+        ahead (:mod:`hil.node.joint_window`), in pieces, as far as they fit before ``until``
         (``time.monotonic()``); what is left is computed when its first step comes."""
         active = self.lifecycle.active_cycle
         step = -1 if active is None else self.cycle - active  # before activation: block 0

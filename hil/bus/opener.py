@@ -1,6 +1,6 @@
 """Opening a python-can bus, and one line for every way it can fail.
 
-:meth:`hil.lockstep.BusConfig.open` opens every bus of every command (``demo``, ``run``,
+:meth:`hil.runs.lockstep.BusConfig.open` opens every bus of every command (``demo``, ``run``,
 ``emulate``, ``compare``, ``replay --onto-bus``); for anything but the in-process buses it
 calls :func:`open_python_can`. A SocketCAN channel is checked in sysfs before the socket is
 opened (:func:`check_socketcan_device`), and a failure of python-can itself is translated

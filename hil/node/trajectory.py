@@ -32,7 +32,7 @@ Joint space (:class:`JointTrajectory`): ``q^d`` is the leg *length* (m) from
 much for the 1 kHz cycle; :meth:`JointTrajectory.evaluate` computes many times at once
 (:meth:`WorkspaceTrajectory.sample_many` and ``Kinematics.leg_rates_many``, bit-identical to
 ``sample`` row by row, about 2 us per row). A run evaluates its trajectory in blocks of cycles
-as it reaches them (:class:`hil.joint_window.JointWindow`: memory independent of the run's
+as it reaches them (:class:`hil.node.joint_window.JointWindow`: memory independent of the run's
 length); :meth:`JointTrajectory.tabulate` still precomputes a whole :class:`JointTable` (tests,
 short experiments).
 """

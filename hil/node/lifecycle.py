@@ -7,13 +7,13 @@ States (:class:`Phase`):
   every command frame carries force 0. Also the state after a normal end of run.
 * ``ACTIVE`` -- the control law runs and its forces are sent (only to drives that reported
   operation enabled in this cycle's feedback).
-* ``STOPPING`` -- the fault reaction: the safe stop (:mod:`hil.safe_stop`) runs; forces are
+* ``STOPPING`` -- the fault reaction: the safe stop (:mod:`hil.node.safe_stop`) runs; forces are
   still sent while it decelerates to hold, then quick stop.
 * ``FAULT`` -- a monitor tripped and the stop is complete (or could not run): force 0, the
   drives braked; leaving it needs a new run (no automatic reset).
 
 :class:`Lifecycle` keeps the transition history (cycle, from, to, reason) and logs each one
-with :mod:`logging` (logger ``hil.lifecycle``) at WARNING for a fault, INFO otherwise.
+with :mod:`logging` (logger ``hil.node.lifecycle``) at WARNING for a fault, INFO otherwise.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import enum
 import logging
 from dataclasses import dataclass
 
-log = logging.getLogger("hil.lifecycle")
+log = logging.getLogger("hil.node.lifecycle")
 
 
 class Phase(enum.Enum):

@@ -6,8 +6,8 @@ that is half a core, which a fixed-rate loop cannot spend in its own thread (the
 cycle is shorter, and in the realtime demo the emulator thread needs the same GIL). So the
 loop's tap (:class:`ProcessFrameRecorder`) only packs each frame into a buffer (about 1 us),
 and once per cycle, in the slack, hands the buffer to a writer process through a pipe without
-blocking; the writer (``python -m hil.record_process`` semantics, started with ``spawn``) runs
-the ordinary :class:`hil.record.FrameRecorder` into the MCAP file.
+blocking; the writer (``python -m hil.logs.record_process`` semantics, started with ``spawn``) runs
+the ordinary :class:`hil.logs.record.FrameRecorder` into the MCAP file.
 
 Nothing is dropped: a batch the pipe cannot take now stays in the parent's buffer and goes
 with the next one; a backlog above ``max_backlog`` frames is written with a blocking write
@@ -36,7 +36,7 @@ from typing import Any
 import can
 
 from hil.errors import HilError
-from hil.frame_bytes import RX, TX, frame_flags, frame_from
+from hil.protocol.frame_bytes import RX, TX, frame_flags, frame_from
 
 _FRAME = struct.Struct("<BdIHB")  # kind 0, timestamp, id, flags, payload length
 _TRUTH = struct.Struct("<Bd6d")  # kind 1, time, pose
@@ -66,8 +66,8 @@ def _writer_main(
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # not the parent's FIFO
         os.sched_setaffinity(0, range(os.cpu_count() or 1))  # nor pinned to its CPUs
         os.nice(5)
+    from hil.logs.record import FrameRecorder, McapRecorder, record_truth
     from hil.protocol.codec import Protocol
-    from hil.record import FrameRecorder, McapRecorder, record_truth
 
     recorder = McapRecorder(path, metadata=metadata, dbc_text=dbc_text)
     frames = FrameRecorder(recorder, Protocol.load(dbc_path), bus_name)
@@ -104,7 +104,7 @@ def _writer_main(
 
 
 class _Pose(list):  # type: ignore[type-arg]
-    """A pose list with numpy's ``tolist`` (what :func:`hil.record.record_truth` calls)."""
+    """A pose list with numpy's ``tolist`` (what :func:`hil.logs.record.record_truth` calls)."""
 
     def tolist(self) -> list[float]:
         return list(self)

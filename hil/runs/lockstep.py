@@ -40,8 +40,7 @@ import can
 import numpy as np
 from can.interfaces.virtual import VirtualBus
 
-from hil.bus import open_python_can, where
-from hil.controller_node import ControllerNode, CycleHook
+from hil.bus.opener import open_python_can, where
 from hil.controllers.base import (
     MODEL_PARAMS_KEY,
     LegUnit,
@@ -50,7 +49,11 @@ from hil.controllers.base import (
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import ConfigError, HilError, RunError
-from hil.joint_window import JointWindow
+from hil.logs.record import McapRecorder, record_truth
+from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
+from hil.node.controller_node import ControllerNode, CycleHook
+from hil.node.joint_window import JointWindow
+from hil.node.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
 from hil.platform.errors import ParameterError
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import (
@@ -63,10 +66,7 @@ from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
 from hil.protocol.profiles import Profile
 from hil.protocol.schedule import heartbeat_due
-from hil.record import McapRecorder, record_truth
-from hil.run_config import check_loop_config
-from hil.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
-from hil.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
+from hil.runs.run_config import check_loop_config
 from plant_emulator.drive import DrivenPlant
 from plant_emulator.faults import FaultPlan
 from plant_emulator.node import EmulatorNode, TruthHook
@@ -120,7 +120,7 @@ class BusConfig:
     """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one).
 
     :meth:`open` is where every command opens every bus: the in-process ones here, any other
-    through :func:`hil.bus.open_python_can` (checked first, each failure one line)."""
+    through :func:`hil.bus.opener.open_python_can` (checked first, each failure one line)."""
 
     interface: str = "virtual"
     channel: str | None = None
@@ -157,10 +157,10 @@ class BusConfig:
         if self.interface == "virtual":
             return OrderedVirtualBus(channel=channel, can_filters=can_filters, **kwargs)
         if self.interface == "socketpair":  # the realtime demo's emulator child process
-            from hil.pair_bus import PairBus
+            from hil.bus.pair_bus import PairBus
 
             return PairBus(channel, can_filters=can_filters, **kwargs)
-        # every other interface: checked before and translated on failure (hil.bus)
+        # every other interface: checked before and translated on failure (hil.bus.opener)
         return open_python_can(self.interface, channel, can_filters=can_filters, **kwargs)
 
 
@@ -181,13 +181,13 @@ class LoopConfig:
     plant_overrides: Mapping[str, object] = field(default_factory=dict)  # plant only
     frame_loss: float = 0.0  # probability that a cyclic frame (not SYNC) is lost on the bus
     frame_loss_seed: int = 0
-    monitor: Mapping[str, Any] = field(default_factory=dict)  # [monitor] table (hil.monitor)
-    safe_stop: Mapping[str, Any] = field(default_factory=dict)  # [safe_stop] (hil.safe_stop)
+    monitor: Mapping[str, Any] = field(default_factory=dict)  # [monitor] table (hil.node.monitor)
+    safe_stop: Mapping[str, Any] = field(default_factory=dict)  # [safe_stop] (hil.node.safe_stop)
     faults: Mapping[str, Any] | None = None  # [faults] table (plant_emulator.faults)
     stop_at_end: bool = True  # end the run with the safe stop (ramp, quick stop, brake)
     kill_controller_at_cycle: int | None = None  # lock-step: the controller process dies here
     dbc_path: Path | None = None  # None: the shipped DBC (any DBC must pass the contract)
-    # memory of a long run (hil.runlog): the run log keeps at most this many rows (every
+    # memory of a long run (hil.logs.runlog): the run log keeps at most this many rows (every
     # cycle up to it, evenly decimated beyond), the recorder tap the first this many payloads
     # of each identifier (the digests cover every frame)
     log_max_rows: int = RUNLOG_MAX_ROWS
@@ -195,7 +195,7 @@ class LoopConfig:
     def __post_init__(self) -> None:
         """Refuse a bad configuration here, before anything is created from it: every number
         in its range, every file it names, the tables, the cross-field rules
-        (:func:`hil.run_config.check_loop_config`; :func:`prepare` checks again)."""
+        (:func:`hil.runs.run_config.check_loop_config`; :func:`prepare` checks again)."""
         check_loop_config(self)
 
 
@@ -307,7 +307,7 @@ def run_metadata(
         "params": params_source,
         "interface": cfg.bus.interface,
         "mode": mode,
-        # for `hil replay --against-controller` (hil/replay.py)
+        # for `hil replay --against-controller` (hil/logs/replay.py)
         "dbc_sha256": hashlib.sha256(dbc_text.encode("utf-8")).hexdigest(),
         "params_path": "" if cfg.params_path is None else str(cfg.params_path),
         "blend_s": repr(cfg.blend_s),
@@ -357,8 +357,8 @@ def load_run_config(path: str | Path) -> dict[str, Any]:
     parameter file or the DBC are :class:`LoopConfig`'s."""
     from hil.config_file import read_toml
     from hil.errors import ConfigError
-    from hil.monitor import SCHEMA as MONITOR_SCHEMA
-    from hil.safe_stop import load_config
+    from hil.node.monitor import SCHEMA as MONITOR_SCHEMA
+    from hil.node.safe_stop import load_config
     from hil.schema import validate
 
     source = Path(path)
@@ -548,7 +548,7 @@ class RunLogger:
     plant's pose at every SYNC (``on_truth``, emulator side) and, per trajectory step, each
     leg's force, coupling, adaptive gains and estimates (``on_command``, controller side).
 
-    Bounded (:mod:`hil.runlog`): a run of more than ``max_rows`` trajectory steps keeps every
+    Bounded (:mod:`hil.logs.runlog`): a run of more than ``max_rows`` trajectory steps keeps every
     ``every``-th cycle only (cycles that are multiples of ``every``, on both sides, so a row's
     pose and force are of the same cycle); the arrays are sized for at most ``max_rows`` rows."""
 

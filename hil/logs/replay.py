@@ -1,8 +1,8 @@
 """``hil replay``: read a recorded run back; replay the drives' side against a controller;
 export to / import from the log formats python-can reads and writes.
 
-* :func:`read_log` reads an MCAP log written by :class:`~hil.record.McapRecorder` and verifies
-  all of it (:mod:`hil.log_verify`: every record's opcode and length, every CRC, the indexes,
+* :func:`read_log` reads an MCAP log written by :class:`~hil.logs.record.McapRecorder` and verifies
+  all of it (:mod:`hil.logs.log_verify`: every record's opcode and length, every CRC, the indexes,
   the statistics, log times and sequence numbers per channel): the metadata records and every
   raw frame of the ``/can/<bus>/frames`` channels, in file order. A damaged file is read up to
   its first damage; :attr:`LogContents.error` then says where (byte offset, region), what was
@@ -37,10 +37,10 @@ import can
 from mcap.records import Metadata
 
 from hil.errors import HilError, LogDamagedError
-from hil.log_verify import LogDamage, VerifyingReader
+from hil.logs.log_verify import LogDamage, VerifyingReader
+from hil.logs.record import McapRecorder
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
 from hil.protocol.sync import CycleUnwrapper
-from hil.record import McapRecorder
 
 FRAMES_TOPIC_SUFFIX = "/frames"
 DEFAULT_BUS = "log"
@@ -56,7 +56,7 @@ class DbcMismatchError(HilError):
 @dataclass(frozen=True)
 class ReadError:
     """Where reading a damaged log stopped, and what it read there
-    (:class:`hil.log_verify.LogDamage`)."""
+    (:class:`hil.logs.log_verify.LogDamage`)."""
 
     path: Path
     offset: int  # bytes: where the damage was read (the start of the record holding it)
@@ -97,7 +97,8 @@ class LogContents:
 
 
 def message_from_record(record: Mapping[str, Any]) -> can.Message:
-    """A ``can.Message`` from a ``/can/<bus>/frames`` record (:func:`hil.record.frame_record`)."""
+    """A ``can.Message`` from a ``/can/<bus>/frames`` record
+    (:func:`hil.logs.record.frame_record`)."""
     return can.Message(
         timestamp=float(record["timestamp"]),
         arbitration_id=int(record["id"]),
@@ -119,7 +120,7 @@ def _frame_bus(topic: str) -> str | None:
 
 
 def read_log(path: str | Path) -> LogContents:
-    """Read an MCAP log and verify it (:mod:`hil.log_verify`): every record, CRC, index and
+    """Read an MCAP log and verify it (:mod:`hil.logs.log_verify`): every record, CRC, index and
     statistic. A damaged log is read up to its first damage: ``error`` says where and what,
     ``frames`` holds the frames of the whole chunks before it."""
     import json
@@ -313,11 +314,11 @@ def _literal(contents: LogContents, key: str) -> Any:
 def loop_config_from_log(
     contents: LogContents, overrides: Mapping[str, object] | None = None
 ) -> Any:
-    """The :class:`~hil.lockstep.LoopConfig` of the logged run (controller config changed by
+    """The :class:`~hil.runs.lockstep.LoopConfig` of the logged run (controller config changed by
     ``overrides``). The run's [monitor] and [safe_stop] tables and ``stop_at_end`` are taken
     from the ``run`` metadata when it holds them (keys ``monitor``, ``safe_stop``,
     ``stop_at_end``), else the defaults."""
-    from hil.lockstep import LoopConfig
+    from hil.runs.lockstep import LoopConfig
 
     run = contents.run
     missing = [k for k in ("controller", "controller_config", "profile", "rate_hz", "duration_s")
@@ -362,7 +363,7 @@ def _command_values(protocol: Protocol, name: str, data: bytes) -> dict[str, flo
 
 def _when(controller: Any) -> str:
     """The controller's phase at its current cycle, for a difference's report."""
-    from hil.lifecycle import Phase
+    from hil.node.lifecycle import Phase
 
     phase = controller.phase
     if phase is Phase.ACTIVE:
@@ -385,7 +386,7 @@ def replay_against_controller(
     a logged EMCY or a monitor trip). Every command frame of every SYNC cycle is compared, and
     at the run level (``problems``): the log's master sent its NMT stop exactly when the fresh
     controller finished (no SYNC after that, none missing), with the same payload."""
-    from hil.lockstep import make_controller, prepare
+    from hil.runs.lockstep import make_controller, prepare
 
     cfg = loop_config_from_log(contents, overrides)
     setup = prepare(cfg)
@@ -477,7 +478,7 @@ class _Feed:
         return f"phase {c.phase.value}{stop}"
 
     def run(self, new_nmt: list[bytes]) -> None:
-        from hil.controller_node import NMT_START, NMT_STOP
+        from hil.node.controller_node import NMT_START, NMT_STOP
 
         protocol = self.protocol
         controller = self.controller

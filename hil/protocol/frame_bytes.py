@@ -1,5 +1,5 @@
 """A CAN frame's flags as one integer, and the frame rebuilt from them: what the pipes between
-this project's processes carry (:mod:`hil.pair_bus`, :mod:`hil.record_process`)."""
+this project's processes carry (:mod:`hil.bus.pair_bus`, :mod:`hil.logs.record_process`)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The closed loop in wall-clock time in one process: the emulator's six drives in their own
-thread (:func:`hil.processes.serve_emulator`, the drives' own clock), the controller and SYNC
-master in the calling thread (:func:`hil.processes.run_controller`, the fixed-rate loop of
-:mod:`hil.realtime`), both on the configured bus (python-can's ``virtual`` by default).
+thread (:func:`hil.runs.processes.serve_emulator`, the drives' own clock), the controller and SYNC
+master in the calling thread (:func:`hil.runs.processes.run_controller`, the fixed-rate loop of
+:mod:`hil.runs.realtime`), both on the configured bus (python-can's ``virtual`` by default).
 
 Why threads and not a child process: the cycle is sequential (SYNC -> the drives' feedback ->
 the law -> the commands), so a second core buys only the overlap of the plant's integration
@@ -28,12 +28,12 @@ from typing import Any
 import numpy as np
 
 from hil.errors import ConfigError, RunError
-from hil.lockstep import BusConfig, LoopConfig, RunLogger, prepare
-from hil.processes import ProcessStats, run_controller, serve_emulator
-from hil.realtime import RealtimeOptions, prepare_process, warm_up
-from hil.record import McapRecorder, record_truth
-from hil.rt_stats import Histogram, latency_histograms
-from hil.runlog import RunLog
+from hil.logs.record import McapRecorder, record_truth
+from hil.logs.runlog import RunLog
+from hil.runs.lockstep import BusConfig, LoopConfig, RunLogger, prepare
+from hil.runs.processes import ProcessStats, run_controller, serve_emulator
+from hil.runs.realtime import RealtimeOptions, prepare_process, warm_up
+from hil.runs.rt_stats import Histogram, latency_histograms
 
 EMULATOR_JOIN_S = 30.0
 
@@ -64,7 +64,7 @@ def run_realtime(
     say: Callable[[str], None] = _say,
 ) -> RealtimeResult:
     """Run ``cfg`` in wall-clock time (the controller here, the emulator in a child process
-    or a thread); the same log and Table 2 inputs as :func:`hil.lockstep.run_lockstep`, plus
+    or a thread); the same log and Table 2 inputs as :func:`hil.runs.lockstep.run_lockstep`, plus
     the realtime statistics."""
     if emulator not in EMULATOR_PLACES:
         raise ConfigError(f"--emulator: value {emulator!r} is not one of {EMULATOR_PLACES}")
@@ -77,7 +77,7 @@ def run_realtime(
         bus = BusConfig(bus.interface, f"stewart-hil-rt-{uuid.uuid4().hex[:12]}")
     logger = RunLogger(setup, cfg.log_max_rows)
     # (wall time, pose) for the recording: the SYNCs the run log keeps (every one unless the
-    # run is longer than the log's limit, hil.runlog), written at the end
+    # run is longer than the log's limit, hil.logs.runlog), written at the end
     truth_at: list[tuple[float, np.ndarray]] = []
 
     def on_truth(cycle: int, t_s: float, pose: np.ndarray, force: np.ndarray) -> None:
@@ -190,7 +190,7 @@ def _emulator_child(
     time)."""
     import signal
 
-    from hil.pair_bus import register
+    from hil.bus.pair_bus import register
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent ends the run (NMT stop)
     register(channel, sock)
@@ -217,10 +217,10 @@ def _run_with_child(
     cfg: LoopConfig, opts: RealtimeOptions, *, timeout_s: float, say: Callable[[str], None]
 ) -> RealtimeResult:
     """The emulator in a child process (its own interpreter and GIL, on the other core), on a
-    socket pair (:mod:`hil.pair_bus`); the controller and SYNC master here."""
+    socket pair (:mod:`hil.bus.pair_bus`); the controller and SYNC master here."""
     import multiprocessing
 
-    from hil.pair_bus import register, socket_pair
+    from hil.bus.pair_bus import register, socket_pair
 
     setup = prepare(cfg)
     logger = RunLogger(setup, cfg.log_max_rows)

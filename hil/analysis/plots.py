@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.runlog import RunLog
+from hil.logs.runlog import RunLog
 
 _POSE_NAMES = ("X (m)", "Y (m)", "Z (m)", "alpha (rad)", "beta (rad)", "gamma (rad)")
 _STYLES = ("-", "--", "-.", ":")
@@ -135,7 +135,7 @@ def write_estimates_figure(run: RunLog, name: str, path: Path) -> Path:
 def write_latency_histogram(
     histograms: Mapping[str, object], path: Path, *, title: str = "Cycle latency"
 ) -> Path:
-    """One panel per :class:`hil.rt_stats.Histogram` (counts per bin, log scale), with its
+    """One panel per :class:`hil.runs.rt_stats.Histogram` (counts per bin, log scale), with its
     p50, p99 and max marked."""
     plt = _pyplot()
     names = list(histograms)
