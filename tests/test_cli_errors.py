@@ -271,7 +271,7 @@ def test_an_unexpected_exception_is_one_line_too(
 ) -> None:
     """A bug (here: a profile loader that raises ZeroDivisionError) is still one line, exit 1,
     and HIL_TRACEBACK=1 lets the traceback through for whoever debugs it."""
-    import hil.cli as cli
+    import hil.cli.busload as cli
 
     def broken(*args: Any, **kwargs: Any) -> Any:
         raise ZeroDivisionError("division by zero")

@@ -165,7 +165,7 @@ def test_emulator_sources_name_only_the_shared_layers_of_hil() -> None:
 
 # The wings of hil/ that compose both sides: only these (and the command line) may name the
 # emulator (README "Layout").
-COMPOSING = ("hil/runs/", "hil/cli.py")
+COMPOSING = ("hil/runs/", "hil/cli/")
 
 
 def _hil_sources() -> list[Path]:
