@@ -17,8 +17,9 @@ from hil.controllers import (
 )
 from hil.controllers.regressor import true_parameters
 from hil.node.controller_node import ControllerNode
+from hil.node.joint_trajectory import JointTrajectory
 from hil.node.monitor import LOSSY_BUS
-from hil.node.trajectory import JointTrajectory, paper_trajectory
+from hil.node.trajectory import paper_trajectory
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import PlatformParams
 from hil.protocol.codec import Protocol

@@ -137,7 +137,7 @@ def test_no_leg_unit_can_reach_another_in_memory() -> None:
     proto = Protocol.load()
     units = make_leg_units("fafs")
     desired = paper_trajectory()
-    from hil.node.trajectory import JointTrajectory
+    from hil.node.joint_trajectory import JointTrajectory
     from hil.platform.kinematics import Kinematics
     from hil.platform.params import load_params
 

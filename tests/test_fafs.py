@@ -24,7 +24,8 @@ from hil.controllers import (
     make_leg_units,
 )
 from hil.controllers.fafs import FafsConfig, FafsUnit, q0_from_params
-from hil.node.trajectory import JointTrajectory, paper_trajectory
+from hil.node.joint_trajectory import JointTrajectory
+from hil.node.trajectory import paper_trajectory
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import PlatformParams
 

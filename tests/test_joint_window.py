@@ -10,13 +10,9 @@ import numpy as np
 import pytest
 
 from hil.controllers.base import Desired
+from hil.node.joint_trajectory import JointTrajectory
 from hil.node.joint_window import KEEP_BLOCKS, JointWindow, TabledRows
-from hil.node.trajectory import (
-    HoldTrajectory,
-    JointTrajectory,
-    TrajectoryError,
-    paper_trajectory,
-)
+from hil.node.trajectory import HoldTrajectory, TrajectoryError, paper_trajectory
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import PlatformParams
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.node.joint_trajectory import JointTrajectory
 from hil.node.trajectory import (
     HoldTrajectory,
-    JointTrajectory,
     PiecewiseLinearTrajectory,
     SampledTrajectory,
     TrajectoryError,

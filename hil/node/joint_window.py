@@ -2,10 +2,11 @@
 
 A rig may run a trajectory for hours, so no participant tables it for the whole run: a
 :class:`JointWindow` computes ``q^d, q_dot^d, q_ddot^d`` for a block of ``block_steps``
-consecutive trajectory steps at once (:meth:`hil.node.trajectory.JointTrajectory.evaluate`:
+consecutive trajectory steps at once (:meth:`hil.node.joint_trajectory.JointTrajectory.evaluate`:
 vectorised, bit-identical to one ``sample`` per step, so the frames on the wire are the same
 as with a whole-run table) and keeps only the last ``KEEP_BLOCKS`` blocks. Step k is the time
-``start_s + k * period_s``, exactly as :meth:`hil.node.trajectory.JointTrajectory.tabulate` has it.
+``start_s + k * period_s``, exactly as
+:meth:`hil.node.joint_trajectory.JointTrajectory.tabulate` has it.
 
 A block of 128 steps costs about 0.45 ms in all (measured alone; more where another thread
 shares the GIL), which a cycle of a 1 kHz loop cannot absorb on top of its own work. So it is
@@ -36,7 +37,8 @@ from typing import overload
 import numpy as np
 
 from hil.controllers.base import Desired
-from hil.node.trajectory import FloatArray, JointTrajectory, Sample, check_stroke
+from hil.node.joint_trajectory import JointTrajectory, check_stroke
+from hil.node.trajectory import FloatArray, Sample
 
 BLOCK_STEPS = 128
 """Trajectory steps per block (about 0.45 ms in all, in pieces)."""

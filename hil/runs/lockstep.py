@@ -52,8 +52,9 @@ from hil.errors import ConfigError, HilError, RunError
 from hil.logs.record import McapRecorder, record_truth
 from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
 from hil.node.controller_node import ControllerNode, CycleHook
+from hil.node.joint_trajectory import JointTrajectory
 from hil.node.joint_window import JointWindow
-from hil.node.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
+from hil.node.trajectory import WorkspaceTrajectory, paper_trajectory
 from hil.platform.errors import ParameterError
 from hil.platform.kinematics import Kinematics
 from hil.platform.params import (
