@@ -46,3 +46,15 @@ def paper_pose(t: float) -> np.ndarray:
     z = 0.5 * t + 2.5 if t <= 1 else 3.0
     a = 0.0 if t <= 1 else 0.025 * t - 0.025 if t <= 5 else 0.1
     return np.array([x, y, z, a, 0.0, 0.0])
+
+
+@pytest.fixture(autouse=True)
+def _no_python_can_configuration(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The commands read python-can's configuration (hil.bus.config): a developer's ~/.canrc
+    or CAN_* variables must not change which bus a test opens. Tests of that configuration
+    set their own."""
+    import can.util
+
+    for key in [k for k in os.environ if k.startswith("CAN_")]:
+        monkeypatch.delenv(key)
+    monkeypatch.setattr(can.util, "CONFIG_FILES", [])

@@ -105,7 +105,7 @@ IMPERSONATES_DRIVES = (
 
 def check_arming(
     interface: str,
-    channel: str | None,
+    channel: str | int | None,
     *,
     armed: bool,
     sysfs_root: str | Path | None = None,
@@ -134,7 +134,7 @@ def check_arming(
     socketcan = interface == "socketcan"
     if socketcan and not channel:
         raise ConfigError(f"{bus}: SocketCAN needs a channel, e.g. --channel vcan0")
-    device = channel or ""  # a SocketCAN channel is given from here on (refused above)
+    device = str(channel or "")  # a SocketCAN channel is given from here on (refused above)
     if socketcan:
         missing = socketcan_device_problem(device, root, kernel_problem)
         if missing is not None:

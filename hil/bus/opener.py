@@ -47,7 +47,7 @@ _KERNEL_ERRNOS = frozenset({errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT})
 _PERMISSION_ERRNOS = frozenset({errno.EPERM, errno.EACCES})
 
 
-def where(interface: str, channel: str | None) -> str:
+def where(interface: str, channel: str | int | None) -> str:
     """How every bus message starts: ``bus: interface 'socketcan' channel 'vcan0'``."""
     return f"bus: interface {interface!r} channel {channel!r}"
 
@@ -149,7 +149,7 @@ def _errno_of(exc: BaseException) -> int | None:
     return None
 
 
-def unknown_interface(interface: str, channel: str | None) -> ConfigError | None:
+def unknown_interface(interface: str, channel: str | int | None) -> ConfigError | None:
     """The refusal of an interface name python-can does not know (a typo); ``None`` if known."""
     if interface in can.interfaces.VALID_INTERFACES:
         return None
@@ -160,10 +160,12 @@ def unknown_interface(interface: str, channel: str | None) -> ConfigError | None
     )
 
 
-def open_error(interface: str, channel: str | None, exc: BaseException) -> ConfigError:
+def open_error(interface: str, channel: str | int | None, exc: BaseException) -> ConfigError:
     """The one-line refusal for ``exc``, raised by python-can opening ``interface``/``channel``."""
     head = where(interface, channel)
-    if isinstance(exc, can.CanInterfaceNotImplementedError | ImportError):
+    # python-can's CanInterfaceNotImplementedError is a NotImplementedError, and so is what
+    # can.Bus(..., ignore_config=True) raises for an interface name it does not know
+    if isinstance(exc, NotImplementedError | ImportError):
         unknown = unknown_interface(interface, channel)
         if unknown is not None:
             return unknown
@@ -191,11 +193,11 @@ def open_error(interface: str, channel: str | None, exc: BaseException) -> Confi
     )
 
 
-def open_python_can(interface: str, channel: str, **kwargs: Any) -> can.BusABC:
+def open_python_can(interface: str, channel: str | int, **kwargs: Any) -> can.BusABC:
     """``can.Bus(interface=..., channel=..., **kwargs)``; every failure becomes one
     :class:`ConfigError` naming the interface, the channel and the fix."""
     if interface == "socketcan":
-        check_socketcan_device(channel, fd=bool(kwargs.get("fd")))
+        check_socketcan_device(str(channel), fd=bool(kwargs.get("fd")))
     try:
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except Exception as exc:  # a driver may raise anything (kvaser without canlib: NameError)

@@ -87,16 +87,12 @@ def _add_profile_arguments(parser: argparse.ArgumentParser, *, many: bool) -> No
     parser.add_argument("--dbc", metavar="PATH", help="DBC file (default: the shipped one)")
 
 
-def _add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """python-can's own conventions: an interface name and a channel."""
-    parser.add_argument(
-        "--interface", default="virtual", help="python-can interface (default: virtual)"
-    )
-    parser.add_argument(
-        "--channel",
-        default=None,
-        help="python-can channel, e.g. vcan0 or can0 (default: a fresh virtual channel)",
-    )
+def _add_bus_arguments(parser: argparse.ArgumentParser, channel_help: str | None = None) -> None:
+    """python-can's bus options, as python-can's own tools take them
+    (:func:`hil.bus.config.add_bus_arguments`; resolved in :func:`hil.cli.program.main`)."""
+    from hil.bus.config import add_bus_arguments
+
+    add_bus_arguments(parser, channel_help=channel_help)
 
 
 def _key_value(text: str) -> tuple[str, object]:
@@ -191,17 +187,28 @@ def _profile(args: argparse.Namespace) -> Any:
     return profile.replace(rate_hz=args.rate_hz) if args.rate_hz is not None else profile
 
 
-def _check_bus(args: argparse.Namespace, *, fd: bool, risk: str | None = None) -> None:
-    """Before anything runs or is written: the arming check (a real bus needs --arm; a bus
-    that does not exist is refused either way), then a bus other than python-can's virtual
-    one is opened once and closed, so that a bus that cannot be opened is one line now
-    (:mod:`hil.bus.opener`), not a failure after the outputs were created."""
-    from hil.bus.arming import COMMANDS_DRIVES, check_arming
+def _bus_config(args: argparse.Namespace) -> Any:
+    """The command's :class:`~hil.runs.lockstep.BusConfig` (resolved by
+    :func:`hil.bus.config.resolve_bus_arguments`)."""
     from hil.runs.lockstep import BusConfig
 
+    return BusConfig(args.interface, args.channel, args.bus_options)
+
+
+def _check_bus(args: argparse.Namespace, *, risk: str | None = None) -> None:
+    """Before anything runs or is written: the bus options against the run's profile (FD, bit
+    rates), the arming check (a real bus needs --arm; a bus that does not exist is refused
+    either way), then a bus other than python-can's virtual one is opened once and closed, so
+    that a bus that cannot be opened is one line now (:mod:`hil.bus.opener`), not a failure
+    after the outputs were created."""
+    from hil.bus.arming import COMMANDS_DRIVES, check_arming
+    from hil.bus.config import ResolvedBus, check_against_profile
+
+    profile = _profile(args)
+    check_against_profile(ResolvedBus(args.interface, args.channel, args.bus_options), profile)
     check_arming(args.interface, args.channel, armed=args.arm, risk=risk or COMMANDS_DRIVES)
     if args.interface != "virtual":
-        BusConfig(args.interface, args.channel).open(fd=fd).shutdown()
+        _bus_config(args).open(fd=profile.fd).shutdown()
 
 
 def _writable_ancestor(target: Path, option: str, text: str) -> None:
@@ -250,7 +257,7 @@ def _loop_config(args: argparse.Namespace) -> object:
     from pathlib import Path
 
     from hil.node.trajectory import load_csv_trajectory
-    from hil.runs.lockstep import DEFAULT_PROFILE, BusConfig, LoopConfig, load_run_config
+    from hil.runs.lockstep import DEFAULT_PROFILE, LoopConfig, load_run_config
 
     trajectory = (
         load_csv_trajectory(args.trajectory, blend_s=args.blend_s) if args.trajectory else None
@@ -265,7 +272,7 @@ def _loop_config(args: argparse.Namespace) -> object:
         params_path=args.params,
         blend_s=args.blend_s,
         substeps=args.substeps,
-        bus=BusConfig(interface=args.interface, channel=args.channel),
+        bus=_bus_config(args),
         trajectory=trajectory,
         monitor=tables.get("monitor", {}),
         safe_stop=tables.get("safe_stop", {}),

@@ -14,7 +14,6 @@ from hil.cli.common import (
     _key_value,
     _loop_config,
     _positive_int,
-    _profile,
 )
 from hil.errors import ConfigError
 
@@ -88,7 +87,7 @@ def _run_compare(args: argparse.Namespace) -> int:
     for name, key, value in args.compare_config:
         configs.setdefault(name, {})[key] = value
     cfg = _loop_config(args)  # the controller and its settings: per run
-    _check_bus(args, fd=_profile(args).fd)
+    _check_bus(args)
     result = run_compare(
         cfg,  # type: ignore[arg-type]
         out_dir,

@@ -58,7 +58,7 @@ def _run_demo(args: argparse.Namespace) -> int:
     out_dir = _check_output_dir(args.out)
     options = _realtime_options(args)
     cfg = _loop_config(args)
-    _check_bus(args, fd=_profile(args).fd)
+    _check_bus(args)
     out = run_demo(
         cfg,  # type: ignore[arg-type]
         out_dir,
@@ -142,7 +142,7 @@ def _run_run(args: argparse.Namespace) -> int:
     options = _realtime_options(args)
     cfg = _recording_config(args)
     profile = _profile(args)
-    _check_bus(args, fd=profile.fd)
+    _check_bus(args)
     try:
         stats = run_controller(
             cfg,  # type: ignore[arg-type]
@@ -205,7 +205,7 @@ def _run_emulate(args: argparse.Namespace) -> int:
     _check_process_outputs(args)
     options = _realtime_options(args)
     cfg = _recording_config(args)
-    _check_bus(args, fd=_profile(args).fd, risk=IMPERSONATES_DRIVES)
+    _check_bus(args, risk=IMPERSONATES_DRIVES)
     try:
         stats = serve_emulator(
             cfg,  # type: ignore[arg-type]

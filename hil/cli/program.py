@@ -13,8 +13,18 @@ from typing import Any
 
 import can
 
+from hil.bus.config import check_against_profile, resolve_bus_arguments
 from hil.cli.busload import _add_busload, _run_busload
-from hil.cli.common import EXIT_PROBLEM, EXIT_SIGINT, EXIT_SIGTERM, EXIT_USAGE, UsageError, _Parser
+from hil.cli.common import (
+    EXIT_OK,
+    EXIT_PROBLEM,
+    EXIT_SIGINT,
+    EXIT_SIGTERM,
+    EXIT_USAGE,
+    UsageError,
+    _Parser,
+    _profile,
+)
 from hil.cli.compare import _add_compare, _run_compare
 from hil.cli.loop import (
     EMULATE_DESCRIPTION,
@@ -72,6 +82,21 @@ def _parse_args(argv: Sequence[str] | None, program: str | None = None) -> argpa
             f"(`{args.prog_name} --help` lists the options)"
         )
     return args
+
+
+def _opens_a_bus(args: argparse.Namespace) -> bool:
+    """Whether the command takes python-can's bus options and needs them resolved now (``hil
+    replay`` only with --onto-bus or --print-bus-config)."""
+    if "can_config_context" not in args:
+        return False
+    return bool(getattr(args, "onto_bus", True) or args.print_bus_config)
+
+
+def _profile_fd(args: argparse.Namespace) -> bool | None:
+    """Whether the command's profile opens the bus in CAN FD mode (None: no profile, replay)."""
+    if "rate_hz" not in args:
+        return None
+    return bool(_profile(args).fd or args.bus_options.fd)
 
 
 class Terminated(SystemExit):
@@ -142,6 +167,13 @@ def main(argv: Sequence[str] | None = None, *, program: str | None = None) -> in
     old = _install_signal_handlers()
     log_handler = _route_logging()
     try:
+        if _opens_a_bus(args):
+            bus = resolve_bus_arguments(args)
+            if args.print_bus_config:
+                if "rate_hz" in args:  # the loop commands: the options against the profile
+                    check_against_profile(bus, _profile(args))
+                print(bus.describe(fd=_profile_fd(args)))
+                return EXIT_OK
         return run(args)
     except LogDamagedError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)

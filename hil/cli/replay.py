@@ -11,6 +11,8 @@ from typing import Any
 from hil.cli.common import (
     EXIT_OK,
     EXIT_PROBLEM,
+    _add_bus_arguments,
+    _bus_config,
     _check_output_file,
     _count,
     _key_value,
@@ -75,10 +77,8 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     onto.add_argument(
         "--onto-bus",
         action="store_true",
-        help="send the logged frames on --interface/--channel with their logged timing",
+        help="send the logged frames on the bus (bus arguments below) with their logged timing",
     )
-    onto.add_argument("--interface", default="virtual", help="python-can interface")
-    onto.add_argument("--channel", default=None, help="python-can channel (needed: e.g. vcan0)")
     timing = onto.add_mutually_exclusive_group()
     timing.add_argument(
         "--speed",
@@ -106,6 +106,11 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
             "command frames would command the drives on it"
         ),
     )
+    _add_bus_arguments(
+        parser,
+        channel_help="with --onto-bus: python-can channel, needed (e.g. vcan0, can0, "
+        "PCAN_USBBUS1; or from python-can's configuration)",
+    )
 
 
 def _names(text: str | None) -> list[str] | None:
@@ -114,7 +119,6 @@ def _names(text: str | None) -> list[str] | None:
 
 def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
     from hil.logs.replay import replay_onto_bus, select_frames
-    from hil.runs.lockstep import BusConfig
 
     chosen = select_frames(
         frames,
@@ -124,7 +128,7 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
     )
     fd = any(msg.is_fd for _, msg in chosen)
     speed = None if args.as_fast_as_possible else args.speed
-    with BusConfig(args.interface, args.channel).open(fd=fd) as bus:
+    with _bus_config(args).open(fd=fd) as bus:
         sent = replay_onto_bus(chosen, bus, speed=speed)
     timing = "as fast as possible" if speed is None else f"at speed {speed:g}"
     print(f"sent {sent} of {len(frames)} frames onto {args.interface} {args.channel} {timing}")

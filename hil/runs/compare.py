@@ -54,7 +54,6 @@ from hil.logs.runlog import RunLog
 from hil.node.monitor import LOSSY_BUS
 from hil.platform.params import PlatformParams, load_params
 from hil.runs.lockstep import (
-    BusConfig,
     LoopConfig,
     build_trajectory,
     make_controller,
@@ -229,7 +228,7 @@ def _job_config(base: LoopConfig, controller: str, config: Mapping[str, object])
         base,
         controller=controller,
         controller_config=dict(config),
-        bus=BusConfig(base.bus.interface, base.bus.channel),  # a fresh virtual channel each
+        bus=dataclasses.replace(base.bus),  # its own BusConfig: a fresh virtual channel each
         record_path=None,
     )
 

@@ -40,6 +40,7 @@ import can
 import numpy as np
 from can.interfaces.virtual import VirtualBus
 
+from hil.bus.config import BusOptions
 from hil.bus.opener import open_python_can, where
 from hil.controllers.base import (
     MODEL_PARAMS_KEY,
@@ -117,13 +118,16 @@ class OrderedVirtualBus(VirtualBus):
 
 @dataclass(frozen=True)
 class BusConfig:
-    """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one).
+    """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one),
+    and the rest of python-can's options (:class:`hil.bus.config.BusOptions`, resolved from the
+    command line and python-can's configuration by :func:`hil.bus.config.resolve_bus`).
 
     :meth:`open` is where every command opens every bus: the in-process ones here, any other
     through :func:`hil.bus.opener.open_python_can` (checked first, each failure one line)."""
 
     interface: str = "virtual"
-    channel: str | None = None
+    channel: str | int | None = None
+    options: BusOptions = field(default_factory=BusOptions)
 
     def open(
         self,
@@ -146,7 +150,10 @@ class BusConfig:
         if channel is None:
             channel = f"stewart-hil-{os.getpid()}-{next(_channel_ids)}"
             object.__setattr__(self, "channel", channel)
-        kwargs: dict[str, Any] = {"fd": fd, "receive_own_messages": receive_own_messages}
+        kwargs: dict[str, Any] = {
+            "fd": fd or bool(self.options.fd),
+            "receive_own_messages": receive_own_messages,
+        }
         if self.interface == "virtual":
             kwargs["preserve_timestamps"] = not wall_clock  # simulated: deterministic logs
             # python-can filters a virtual bus in software, inside recv(): a frame that does
@@ -155,12 +162,15 @@ class BusConfig:
             # applies them (SocketCAN); here every node checks identifiers itself anyway.
             can_filters = None
         if self.interface == "virtual":
+            kwargs = {**self.options.as_kwargs(), **kwargs}
             return OrderedVirtualBus(channel=channel, can_filters=can_filters, **kwargs)
         if self.interface == "socketpair":  # the realtime demo's emulator child process
             from hil.bus.pair_bus import PairBus
 
             return PairBus(channel, can_filters=can_filters, **kwargs)
-        # every other interface: checked before and translated on failure (hil.bus.opener)
+        # every other interface: checked before and translated on failure (hil.bus.opener);
+        # python-can's configuration was resolved into the options already
+        kwargs = {**self.options.as_kwargs(), **kwargs, "ignore_config": True}
         return open_python_can(self.interface, channel, can_filters=can_filters, **kwargs)
 
 

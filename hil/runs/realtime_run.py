@@ -74,7 +74,7 @@ def run_realtime(
     setup = prepare(cfg)
     bus = cfg.bus
     if bus.channel is None:  # both participants on one fresh virtual channel
-        bus = BusConfig(bus.interface, f"stewart-hil-rt-{uuid.uuid4().hex[:12]}")
+        bus = replace(bus, channel=f"stewart-hil-rt-{uuid.uuid4().hex[:12]}")
     logger = RunLogger(setup, cfg.log_max_rows)
     # (wall time, pose) for the recording: the SYNCs the run log keeps (every one unless the
     # run is longer than the log's limit, hil.logs.runlog), written at the end
