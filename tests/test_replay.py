@@ -321,10 +321,14 @@ def test_dbc_hash_falls_back_to_the_dbc_text(tmp_path: Path) -> None:
 
 
 # --- export / import -------------------------------------------------------------------------
-TIME_RESOLUTION_S = {".log": 1e-6, ".asc": 1e-6, ".blf": 1e-9, ".csv": 1e-6}  # blf: ns
+TIME_RESOLUTION_S = {".log": 1e-6, ".asc": 1e-6, ".blf": 1e-9, ".csv": 1e-6, ".mf4": 1e-9,
+                     ".trc": 1.2e-6}  # fmt: skip
+"""blf: ns; mf4: float64 seconds from the first frame; trc: the start (in days, read back to the
+microsecond) and each offset (ms with 3 decimals) rounded to 1 us: 0.5 + 0.5 us, and 0.16 us
+of the start's float64 days."""
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv"])
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv", ".mf4", ".trc"])
 def test_mcap_to_python_can_format_and_back_keeps_every_frame(
     tmp_path: Path, suffix: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -387,7 +391,7 @@ def test_candump_log_from_a_rig_imports(tmp_path: Path) -> None:
     assert {"/can/can0/SYNC_FD", "/can/can0/SYNC"} <= topics
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".mf4", ".trc"])
 def test_wall_clock_timestamps_survive_export(tmp_path: Path, suffix: str) -> None:
     """A rig log (epoch timestamps) through each format: ASC's start is to the millisecond."""
     path = tmp_path / "rig.log"
@@ -397,7 +401,7 @@ def test_wall_clock_timestamps_survive_export(tmp_path: Path, suffix: str) -> No
     assert main(["replay", str(tmp_path / "a.mcap"), "--export", str(out)]) == EXIT_OK
     assert main(["replay", str(out), "--import", str(tmp_path / "b.mcap")]) == EXIT_OK
     times = [m.timestamp for _, m in read_log(tmp_path / "b.mcap").frames]
-    start_resolution = 1e-3 if suffix == ".asc" else 1e-6
+    start_resolution = {".asc": 1e-3, ".trc": 1.2e-6}.get(suffix, 1e-6)
     assert times[0] == pytest.approx(1700000000.0001, abs=start_resolution)
     assert times[1] - times[0] == pytest.approx(0.001134, abs=1e-6)
 

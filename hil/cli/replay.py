@@ -21,8 +21,9 @@ from hil.cli.common import (
 from hil.errors import ConfigError, HilError, LogDamagedError
 from hil.protocol.codec import Protocol
 
-EXPORT_SUFFIXES = (".log", ".asc", ".blf", ".csv")
-"""The python-can formats ``replay --export`` writes (can.Logger picks the writer by suffix)."""
+EXPORT_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".mf4", ".trc")
+"""The python-can formats ``replay --export`` writes (:data:`hil.logs.log_formats.EXPORT_SUFFIXES`,
+repeated here so that ``--help`` does not import python-can's writers)."""
 
 
 def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -33,7 +34,8 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
             "Read an MCAP log of a run (hil demo's run.mcap). --against-controller: feed the "
             "logged drive frames to a fresh controller in lock-step and report every command "
             "frame that differs from the logged one (exit status 1 on any difference). "
-            "--export OUT.{log,asc,blf,csv}: write the raw frames with python-can. "
+            "--export OUT.{log,asc,blf,csv,mf4,trc}: write the raw frames with python-can's "
+            "writers (MF4 needs asammdf: pip install 'stewart-hil[mf4]'). "
             "--import OUT.mcap: read LOG in any python-can format into an MCAP log. "
             "--onto-bus: send the logged frames on a bus with their logged timing, scaled by "
             "--speed or as fast as possible, optionally only some senders or messages. "
@@ -68,7 +70,7 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
         help="print at most N >= 0 differences (all are counted; default 50, 0: all)",
     )
     parser.add_argument(
-        "--export", metavar="OUT", help="write the raw frames (.log .asc .blf .csv)"
+        "--export", metavar="OUT", help="write the raw frames (.log .asc .blf .csv .mf4 .trc)"
     )
     parser.add_argument(
         "--import", dest="import_to", metavar="OUT.mcap", help="convert a python-can log to MCAP"
@@ -118,7 +120,7 @@ def _names(text: str | None) -> list[str] | None:
 
 
 def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
-    from hil.logs.replay import replay_onto_bus, select_frames
+    from hil.logs.onto_bus import replay_onto_bus, select_frames
 
     chosen = select_frames(
         frames,
@@ -135,13 +137,14 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from hil.logs.replay import import_log, read_log
+    from hil.logs.log_formats import format_problem, import_log
+    from hil.logs.log_read import read_log
 
-    if args.export and Path(args.export).suffix.lower() not in EXPORT_SUFFIXES:
-        raise ConfigError(
-            f"--export {args.export!r}: unknown format {Path(args.export).suffix or '(none)'!r}: "
-            f"name a file ending in {', '.join(EXPORT_SUFFIXES)}"
-        )
+    if args.export and (problem := format_problem(args.export, "--export", EXPORT_SUFFIXES)):
+        raise ConfigError(problem)
+    mf4_source = args.import_to and Path(args.log).suffix.lower() == ".mf4"
+    if mf4_source and (problem := format_problem(args.log, "replay LOG", (".mf4",))):
+        raise ConfigError(problem)
     _check_output_file(args.export, "--export")
     _check_output_file(args.import_to, "--import")
     if args.onto_bus:
@@ -180,14 +183,18 @@ def _run_replay(args: argparse.Namespace) -> int:
 
 def _replay_actions(args: argparse.Namespace, contents: Any) -> int:
     """--export, --onto-bus and --against-controller on the frames read; the exit status."""
-    from hil.logs.replay import check_dbc, export_log, replay_against_controller
+    from hil.logs.log_formats import export_log
+    from hil.logs.replay import check_dbc, replay_against_controller
 
     status = EXIT_OK
     buses = sorted({bus for bus, _ in contents.frames})
     print(f"{args.log}: {len(contents.frames)} frames read (buses: {', '.join(buses) or '-'})")
     if args.export:
         count = export_log(contents.frames, args.export)
-        print(f"exported {count} frames to {args.export}")
+        left_out = len(contents.frames) - count
+        note = f" ({left_out} error frames left out: TRC has none python-can reads)"
+        note = note if left_out else ""
+        print(f"exported {count} frames to {args.export}{note}")
     if args.onto_bus:
         _replay_onto_bus(args, contents.frames)
     if args.against_controller:

@@ -1,12 +1,6 @@
-"""``hil replay``: read a recorded run back; replay the drives' side against a controller;
-export to / import from the log formats python-can reads and writes.
+"""``hil replay``: replay the drives' side of a recorded run against a controller, or the
+logged frames onto a bus.
 
-* :func:`read_log` reads an MCAP log written by :class:`~hil.logs.record.McapRecorder` and verifies
-  all of it (:mod:`hil.logs.log_verify`: every record's opcode and length, every CRC, the indexes,
-  the statistics, log times and sequence numbers per channel): the metadata records and every
-  raw frame of the ``/can/<bus>/frames`` channels, in file order. A damaged file is read up to
-  its first damage; :attr:`LogContents.error` then says where (byte offset, region), what was
-  read there and how many frames before it. A crash loses at most the open chunk.
 * :func:`replay_against_controller` is the firmware regression check: a fresh controller node,
   built from the run's configuration in the log's ``run`` metadata (optionally changed), gets
   the logged frames of the drives (every message whose DBC senders are all ``DRIVE_<i>``
@@ -15,177 +9,64 @@ export to / import from the log formats python-can reads and writes.
   logged one of the same cycle and leg. The controller's own frames reach its co-hosted units
   through a loopback, as on the bus with ``receive_own_messages``; the logged controller
   frames are only compared, never fed.
-* :func:`export_log` writes the raw frames with python-can's ``can.Logger`` (``.log`` candump
-  -L, ``.asc``, ``.blf``, ``.csv``, ...); :func:`import_log` reads any ``can.LogReader`` format
-  into an MCAP with raw and decoded channels.
+
+Reading a log is :mod:`hil.logs.log_read` (:func:`read_log`), exporting and importing
+python-can's formats :mod:`hil.logs.log_formats`, sending logged frames onto a bus
+:mod:`hil.logs.onto_bus`; their names are importable from here too.
 """
 
 from __future__ import annotations
 
 import ast
-import hashlib
-import mmap
-import os
-import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import can
-from mcap.records import Metadata
 
-from hil.errors import HilError, LogDamagedError
-from hil.logs.log_verify import LogDamage, VerifyingReader
-from hil.logs.record import McapRecorder
-from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
+from hil.errors import HilError
+from hil.logs.log_formats import DEFAULT_BUS, FORMATS_WITHOUT_FD, export_log, import_log
+from hil.logs.log_read import (
+    FRAMES_TOPIC_SUFFIX,
+    LogContents,
+    ReadError,
+    current_dbc_sha256,
+    dbc_sha256,
+    message_from_record,
+    read_log,
+)
+from hil.logs.onto_bus import replay_onto_bus, select_frames
+from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Protocol
 from hil.protocol.sync import CycleUnwrapper
 
-FRAMES_TOPIC_SUFFIX = "/frames"
-DEFAULT_BUS = "log"
-FORMATS_WITHOUT_FD = (".csv",)
-"""python-can's CSV has no FD/BRS columns: on import, a frame whose identifier and length match
-a DBC message takes the DBC's FD and BRS flags (any other frame stays classical)."""
+__all__ = [  # the names of the module before it was split, importable from here
+    "DEFAULT_BUS",
+    "FORMATS_WITHOUT_FD",
+    "FRAMES_TOPIC_SUFFIX",
+    "DbcMismatchError",
+    "LogContents",
+    "ReadError",
+    "check_dbc",
+    "current_dbc_sha256",
+    "dbc_sha256",
+    "drive_frame_ids",
+    "export_log",
+    "import_log",
+    "loop_config_from_log",
+    "message_from_record",
+    "read_log",
+    "replay_against_controller",
+    "replay_onto_bus",
+    "select_frames",
+]
 
 
 class DbcMismatchError(HilError):
     """The log was recorded with another DBC than the current one."""
 
 
-@dataclass(frozen=True)
-class ReadError:
-    """Where reading a damaged log stopped, and what it read there
-    (:class:`hil.logs.log_verify.LogDamage`)."""
-
-    path: Path
-    offset: int  # bytes: where the damage was read (the start of the record holding it)
-    size: int  # bytes in the file
-    frames: int  # raw frames read and verified before the damage (those of whole chunks)
-    region: str
-    detail: str
-    not_mcap: bool = False  # the file is not an MCAP file at all (empty, another format)
-
-    def __str__(self) -> str:
-        if self.not_mcap:
-            return (
-                f"log '{self.path}' is not an MCAP file ({self.detail}); a python-can log "
-                "(.log .asc .blf .csv) is converted with --import OUT.mcap"
-            )
-        return (
-            f"log '{self.path}' is damaged at byte {self.offset} of {self.size}, in "
-            f"{self.region}: {self.detail}; {self.frames} frames read and verified before it"
-        )
-
-
-@dataclass
-class LogContents:
-    """What a log holds: metadata by record name, raw frames by bus in file order.
-
-    ``error``: the log is damaged, and ``frames`` are those before the damage (whole chunks,
-    in file order); ``warnings``: harmless findings (bytes after the end of the MCAP file)."""
-
-    path: Path
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    frames: list[tuple[str, can.Message]] = field(default_factory=list)  # (bus, frame)
-    error: ReadError | None = None
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def run(self) -> dict[str, str]:
-        return self.metadata.get("run", {})
-
-
-def message_from_record(record: Mapping[str, Any]) -> can.Message:
-    """A ``can.Message`` from a ``/can/<bus>/frames`` record
-    (:func:`hil.logs.record.frame_record`)."""
-    return can.Message(
-        timestamp=float(record["timestamp"]),
-        arbitration_id=int(record["id"]),
-        is_extended_id=bool(record["extended"]),
-        is_fd=bool(record["fd"]),
-        bitrate_switch=bool(record["brs"]),
-        is_error_frame=bool(record["error"]),
-        is_remote_frame=bool(record["remote"]),
-        dlc=int(record["dlc"]),
-        data=bytes.fromhex(record["data"]),
-    )
-
-
-def _frame_bus(topic: str) -> str | None:
-    """The bus of a ``/can/<bus>/frames`` topic, else None."""
-    if topic.startswith("/can/") and topic.endswith(FRAMES_TOPIC_SUFFIX):
-        return topic[len("/can/") : -len(FRAMES_TOPIC_SUFFIX)]
-    return None
-
-
-def read_log(path: str | Path) -> LogContents:
-    """Read an MCAP log and verify it (:mod:`hil.logs.log_verify`): every record, CRC, index and
-    statistic. A damaged log is read up to its first damage: ``error`` says where and what,
-    ``frames`` holds the frames of the whole chunks before it."""
-    import json
-
-    path = Path(path)
-    contents = LogContents(path)
-    try:
-        raw = open(path, "rb")  # noqa: SIM115 - closed below
-        size = os.fstat(raw.fileno()).st_size
-    except OSError as exc:
-        raise HilError(f"log '{path}': cannot be read ({exc.strerror})") from exc
-    with raw, mmap.mmap(raw.fileno(), 0, access=mmap.ACCESS_READ) if size else _Empty() as data:
-        reader = VerifyingReader(data)  # type: ignore[arg-type]
-        buses: dict[int, str | None] = {}
-        try:
-            for item in reader.read():
-                if isinstance(item, Metadata):
-                    contents.metadata[item.name] = dict(item.metadata)
-                    continue
-                frames = []
-                for channel, message in item.messages:
-                    bus = buses.get(channel.id, "")
-                    if bus == "":
-                        bus = buses[channel.id] = _frame_bus(channel.topic)
-                    if bus is None:
-                        continue
-                    try:
-                        msg = message_from_record(json.loads(message.data))
-                    except (ValueError, KeyError, TypeError) as exc:
-                        raise LogDamage(
-                            item.offset,
-                            item.region,
-                            f"message {message.sequence} on '{channel.topic}' is not a frame "
-                            f"record ({type(exc).__name__}: {exc})",
-                        ) from None
-                    frames.append((bus, msg))
-                contents.frames.extend(frames)
-        except LogDamage as damage:
-            contents.error = ReadError(
-                path, damage.offset, size, len(contents.frames), damage.region, damage.detail,
-                damage.not_mcap,
-            )  # fmt: skip
-        contents.warnings = [f"warning: log '{path}': {w}" for w in reader.warnings]
-    return contents
-
-
-class _Empty(bytes):
-    """An empty file's contents (mmap cannot map 0 bytes), as a context manager."""
-
-    def __enter__(self) -> bytes:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-
 # --- DBC version -----------------------------------------------------------------------------
-def dbc_sha256(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-def current_dbc_sha256(protocol: Protocol) -> str:
-    return dbc_sha256(Path(protocol.source).read_text(encoding="utf-8"))
-
-
 def check_dbc(contents: LogContents, protocol: Protocol, *, accept_mismatch: bool) -> str | None:
     """Refuse a log recorded with another DBC (its hash from the ``run`` metadata, else from
     the ``dbc`` text); returns a warning when ``accept_mismatch`` let it through."""
@@ -634,167 +515,3 @@ def _report(
         controller_config=dict(cfg.controller_config),
         logged_commands=sum(1 for k, _ in logged if k <= last_cycle),
     )
-
-
-# --- export / import -------------------------------------------------------------------------
-def export_log(frames: Iterable[tuple[str, can.Message]], out: str | Path) -> int:
-    """Write raw frames with ``can.Logger`` (format from the suffix); returns the count."""
-    count = 0
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with can.Logger(str(out)) as logger:  # type: ignore[abstract]
-        for bus, msg in frames:
-            msg.channel = bus
-            logger.on_message_received(msg)
-            count += 1
-    return count
-
-
-def import_log(
-    source: str | Path,
-    out: str | Path,
-    *,
-    protocol: Protocol | None = None,
-    bus_name: str | None = None,
-) -> int:
-    """Read any ``can.LogReader`` format into an MCAP with raw and decoded channels (bus name:
-    ``bus_name``, else the frame's channel as the format gives it, else ``log``); returns the
-    number of frames. A source that python-can cannot read to its end, or a BLF file whose
-    size is not the one its header gives, raises :class:`~hil.errors.LogDamagedError` naming
-    the frames read (they are in ``out``). (The text formats carry no check of their own: a
-    file cut at the end of a line reads as a shorter log.)"""
-    protocol = protocol or Protocol.load()
-    decoder = protocol.decoder()
-    units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
-    dbc_text = Path(protocol.source).read_text(encoding="utf-8")
-    count = 0
-    suffix = Path(source).suffix.lower()
-    infer_fd = suffix in FORMATS_WITHOUT_FD
-    # ASC stores times relative to a start given to the millisecond: absolute ones from it
-    options: dict[str, Any] = {"relative_timestamp": False} if suffix == ".asc" else {}
-    reader = can.LogReader(str(source), **options)  # before the output: an unknown format
-    with (
-        reader,
-        McapRecorder(
-            out,
-            metadata={"imported_from": str(source), "dbc_sha256": dbc_sha256(dbc_text)},
-            dbc_text=dbc_text,
-        ) as recorder,
-    ):
-        for msg in _frames_of(reader, source, out):
-            if infer_fd:
-                layout = None if msg.is_extended_id else protocol.by_id(msg.arbitration_id)
-                if layout is not None and len(msg.data) == layout.length:
-                    msg.is_fd, msg.bitrate_switch = layout.is_fd, layout.bitrate_switch
-            bus = bus_name or (str(msg.channel) if msg.channel is not None else DEFAULT_BUS)
-            recorder.record_frame(bus, msg)
-            result = decoder.decode(msg)
-            if isinstance(result, Decoded):
-                recorder.record_signals(
-                    f"/can/{bus}/{result.name}",
-                    msg.timestamp,
-                    {k: float(v) for k, v in result.values.items()},
-                    units.get(result.name),
-                )
-            count += 1
-    declared = getattr(reader, "file_size", 0) if suffix == ".blf" else 0
-    if declared and declared != os.path.getsize(source):
-        raise LogDamagedError(
-            f"log '{source}' is damaged: its BLF header gives {declared} bytes, the file has "
-            f"{os.path.getsize(source)} (truncated, or bytes added); the {count} frames read "
-            f"were imported into '{out}'"
-        )
-    return count
-
-
-def _frames_of(
-    reader: Iterable[can.Message], source: str | Path, out: str | Path
-) -> Iterator[can.Message]:
-    """The frames of a ``can.LogReader``; what its parser raises (each format's own errors:
-    ValueError, UnicodeDecodeError, zlib.error, struct.error, ...) as a damaged log."""
-    frames = iter(reader)
-    count = 0
-    while True:
-        try:
-            msg = next(frames)
-        except StopIteration:
-            return
-        except Exception as exc:  # a third-party parser: any error of it is damage
-            what = " ".join(f"{type(exc).__name__}: {exc}".split())
-            raise LogDamagedError(
-                f"log '{source}' is damaged after frame {count} (python-can's reader of its "
-                f"format: {what}); the {count} frames before it were imported into '{out}'"
-            ) from exc
-        count += 1
-        yield msg
-
-
-# --- onto a bus ------------------------------------------------------------------------------
-def select_frames(
-    frames: Iterable[tuple[str, can.Message]],
-    protocol: Protocol,
-    *,
-    senders: Iterable[str] | None = None,
-    messages: Iterable[str] | None = None,
-) -> list[tuple[str, can.Message]]:
-    """The frames of the DBC messages sent by one of ``senders`` (DBC node names, e.g.
-    ``DRIVE_1``) and named in ``messages``; None: no filter of that kind. Frames of no DBC
-    message pass only when neither filter is given. An unknown name is refused."""
-    layouts = list(protocol.messages)
-    nodes = {s for lay in layouts for s in lay.senders}
-    names = {lay.name for lay in layouts}
-    keep: set[int] | None = None
-    if senders is not None:
-        wanted = set(senders)
-        if unknown := sorted(wanted - nodes):
-            known = ", ".join(sorted(nodes))
-            raise HilError(f"--only-senders: no DBC node {', '.join(unknown)} (nodes: {known})")
-        keep = {lay.frame_id for lay in layouts if wanted & set(lay.senders)}
-    if messages is not None:
-        wanted = set(messages)
-        if unknown := sorted(wanted - names):
-            raise HilError(f"--only-messages: no DBC message {', '.join(unknown)}")
-        ids = {lay.frame_id for lay in layouts if lay.name in wanted}
-        keep = ids if keep is None else keep & ids
-    frames = list(frames)
-    if keep is None:
-        return frames
-    return [(bus, m) for bus, m in frames if not m.is_extended_id and m.arbitration_id in keep]
-
-
-def replay_onto_bus(
-    frames: Iterable[tuple[str, can.Message]],
-    bus: can.BusABC,
-    *,
-    speed: float | None = 1.0,
-    clock: Callable[[], float] = time.monotonic,
-    sleep: Callable[[float], None] = time.sleep,
-) -> int:
-    """Send the frames on ``bus`` in log order with their logged timing: frame i goes out at
-    ``start + (t_i - t_0) / speed`` (``speed`` None: as fast as possible). Error frames are
-    not sent (a node cannot send one). Returns the number of frames sent."""
-    count = 0
-    t0: float | None = None
-    start = clock()
-    for _bus, logged in frames:
-        if logged.is_error_frame:
-            continue
-        if speed is not None:
-            if t0 is None:
-                t0 = logged.timestamp
-            wait = start + (logged.timestamp - t0) / speed - clock()
-            if wait > 0:
-                sleep(wait)
-        msg = can.Message(
-            arbitration_id=logged.arbitration_id,
-            is_extended_id=logged.is_extended_id,
-            is_fd=logged.is_fd,
-            bitrate_switch=logged.bitrate_switch,
-            is_remote_frame=logged.is_remote_frame,
-            is_error_frame=logged.is_error_frame,
-            dlc=logged.dlc,
-            data=logged.data,
-        )
-        bus.send(msg)
-        count += 1
-    return count
