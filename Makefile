@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record bench-realtime bench-soak clean
+.PHONY: demo test test-fast test-socketcan vcan-shell bench-plant bench-loop bench-codec bench-record bench-realtime bench-soak clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,13 @@ test-fast: $(STAMP)
 test-socketcan: $(STAMP)
 	bash tools/vcan/install.sh
 	bash tools/vcan/run-tier.sh
+
+# Any command where vcan0..vcan4 are up (natively, or in the SocketCAN tier's microVM), e.g.
+#   make vcan-shell CMD='hil emulate -i socketcan -c vcan0 & hil run -i socketcan -c vcan0; wait'
+# Without CMD: an interactive shell in there. tools/vcan/run.sh CMD does the same.
+vcan-shell: $(STAMP)
+	bash tools/vcan/install.sh
+	bash tools/vcan/run.sh $${CMD:+"$$CMD"}
 
 bench-loop: $(STAMP)
 	$(BIN)/python -m benchmarks.loop_bench
