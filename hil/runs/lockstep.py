@@ -167,7 +167,7 @@ class BusConfig:
         if self.interface == "socketpair":  # the realtime demo's emulator child process
             from hil.bus.pair_bus import PairBus
 
-            return PairBus(channel, can_filters=can_filters, **kwargs)
+            return PairBus(str(channel), can_filters=can_filters, **kwargs)
         # every other interface: checked before and translated on failure (hil.bus.opener);
         # python-can's configuration was resolved into the options already
         kwargs = {**self.options.as_kwargs(), **kwargs, "ignore_config": True}
