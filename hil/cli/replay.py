@@ -153,7 +153,10 @@ def _run_replay(args: argparse.Namespace) -> int:
         # the log holds command frames (controlwords, forces): onto a real rig they move drives
         check_arming(args.interface, args.channel, armed=args.arm)
         if args.channel is None:
-            raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
+            raise HilError(
+                "replay --onto-bus: give the bus with --channel (e.g. vcan0), or in python-can's "
+                "configuration (CAN_CHANNEL, ~/.canrc)"
+            )
     if args.import_to:
         if args.against_controller or args.export:
             raise HilError("replay: --import works alone (replay or export the MCAP it writes)")
