@@ -11,6 +11,8 @@ from typing import Any
 from hil.cli.common import (
     EXIT_OK,
     EXIT_PROBLEM,
+    _add_bus_arguments,
+    _bus_config,
     _check_output_file,
     _count,
     _key_value,
@@ -19,8 +21,9 @@ from hil.cli.common import (
 from hil.errors import ConfigError, HilError, LogDamagedError
 from hil.protocol.codec import Protocol
 
-EXPORT_SUFFIXES = (".log", ".asc", ".blf", ".csv")
-"""The python-can formats ``replay --export`` writes (can.Logger picks the writer by suffix)."""
+EXPORT_SUFFIXES = (".log", ".asc", ".blf", ".csv", ".mf4", ".trc")
+"""The python-can formats ``replay --export`` writes (:data:`hil.logs.log_formats.EXPORT_SUFFIXES`,
+repeated here so that ``--help`` does not import python-can's writers)."""
 
 
 def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -31,7 +34,8 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
             "Read an MCAP log of a run (hil demo's run.mcap). --against-controller: feed the "
             "logged drive frames to a fresh controller in lock-step and report every command "
             "frame that differs from the logged one (exit status 1 on any difference). "
-            "--export OUT.{log,asc,blf,csv}: write the raw frames with python-can. "
+            "--export OUT.{log,asc,blf,csv,mf4,trc}: write the raw frames with python-can's "
+            "writers (MF4 needs asammdf: pip install 'stewart-hil[mf4]'). "
             "--import OUT.mcap: read LOG in any python-can format into an MCAP log. "
             "--onto-bus: send the logged frames on a bus with their logged timing, scaled by "
             "--speed or as fast as possible, optionally only some senders or messages. "
@@ -66,7 +70,7 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
         help="print at most N >= 0 differences (all are counted; default 50, 0: all)",
     )
     parser.add_argument(
-        "--export", metavar="OUT", help="write the raw frames (.log .asc .blf .csv)"
+        "--export", metavar="OUT", help="write the raw frames (.log .asc .blf .csv .mf4 .trc)"
     )
     parser.add_argument(
         "--import", dest="import_to", metavar="OUT.mcap", help="convert a python-can log to MCAP"
@@ -75,10 +79,8 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     onto.add_argument(
         "--onto-bus",
         action="store_true",
-        help="send the logged frames on --interface/--channel with their logged timing",
+        help="send the logged frames on the bus (bus arguments below) with their logged timing",
     )
-    onto.add_argument("--interface", default="virtual", help="python-can interface")
-    onto.add_argument("--channel", default=None, help="python-can channel (needed: e.g. vcan0)")
     timing = onto.add_mutually_exclusive_group()
     timing.add_argument(
         "--speed",
@@ -106,6 +108,11 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
             "command frames would command the drives on it"
         ),
     )
+    _add_bus_arguments(
+        parser,
+        channel_help="with --onto-bus: python-can channel, needed (e.g. vcan0, can0, "
+        "PCAN_USBBUS1; or from python-can's configuration)",
+    )
 
 
 def _names(text: str | None) -> list[str] | None:
@@ -113,8 +120,7 @@ def _names(text: str | None) -> list[str] | None:
 
 
 def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
-    from hil.logs.replay import replay_onto_bus, select_frames
-    from hil.runs.lockstep import BusConfig
+    from hil.logs.onto_bus import replay_onto_bus, select_frames
 
     chosen = select_frames(
         frames,
@@ -124,20 +130,21 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
     )
     fd = any(msg.is_fd for _, msg in chosen)
     speed = None if args.as_fast_as_possible else args.speed
-    with BusConfig(args.interface, args.channel).open(fd=fd) as bus:
+    with _bus_config(args).open(fd=fd) as bus:
         sent = replay_onto_bus(chosen, bus, speed=speed)
     timing = "as fast as possible" if speed is None else f"at speed {speed:g}"
     print(f"sent {sent} of {len(frames)} frames onto {args.interface} {args.channel} {timing}")
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from hil.logs.replay import import_log, read_log
+    from hil.logs.log_formats import format_problem, import_log
+    from hil.logs.log_read import read_log
 
-    if args.export and Path(args.export).suffix.lower() not in EXPORT_SUFFIXES:
-        raise ConfigError(
-            f"--export {args.export!r}: unknown format {Path(args.export).suffix or '(none)'!r}: "
-            f"name a file ending in {', '.join(EXPORT_SUFFIXES)}"
-        )
+    if args.export and (problem := format_problem(args.export, "--export", EXPORT_SUFFIXES)):
+        raise ConfigError(problem)
+    mf4_source = args.import_to and Path(args.log).suffix.lower() == ".mf4"
+    if mf4_source and (problem := format_problem(args.log, "replay LOG", (".mf4",))):
+        raise ConfigError(problem)
     _check_output_file(args.export, "--export")
     _check_output_file(args.import_to, "--import")
     if args.onto_bus:
@@ -146,7 +153,10 @@ def _run_replay(args: argparse.Namespace) -> int:
         # the log holds command frames (controlwords, forces): onto a real rig they move drives
         check_arming(args.interface, args.channel, armed=args.arm)
         if args.channel is None:
-            raise HilError("replay --onto-bus: give the bus with --channel (e.g. vcan0)")
+            raise HilError(
+                "replay --onto-bus: give the bus with --channel (e.g. vcan0), or in python-can's "
+                "configuration (CAN_CHANNEL, ~/.canrc)"
+            )
     if args.import_to:
         if args.against_controller or args.export:
             raise HilError("replay: --import works alone (replay or export the MCAP it writes)")
@@ -176,14 +186,18 @@ def _run_replay(args: argparse.Namespace) -> int:
 
 def _replay_actions(args: argparse.Namespace, contents: Any) -> int:
     """--export, --onto-bus and --against-controller on the frames read; the exit status."""
-    from hil.logs.replay import check_dbc, export_log, replay_against_controller
+    from hil.logs.log_formats import export_log
+    from hil.logs.replay import check_dbc, replay_against_controller
 
     status = EXIT_OK
     buses = sorted({bus for bus, _ in contents.frames})
     print(f"{args.log}: {len(contents.frames)} frames read (buses: {', '.join(buses) or '-'})")
     if args.export:
         count = export_log(contents.frames, args.export)
-        print(f"exported {count} frames to {args.export}")
+        left_out = len(contents.frames) - count
+        note = f" ({left_out} error frames left out: TRC has none python-can reads)"
+        note = note if left_out else ""
+        print(f"exported {count} frames to {args.export}{note}")
     if args.onto_bus:
         _replay_onto_bus(args, contents.frames)
     if args.against_controller:
