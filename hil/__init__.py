@@ -2,6 +2,11 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+from hil.mf4_deferred import can_without_mf4
+
+with can_without_mf4():  # python-can would import asammdf and pandas: see hil.mf4_deferred
+    import can  # noqa: F401
+
 from hil.errors import ConfigError, EncodeError, HilError, ProtocolError
 
 try:

@@ -7,6 +7,7 @@ import os
 import numpy as np
 import pytest
 
+import hil  # noqa: F401  (first: python-can's asammdf import deferred, hil.mf4_deferred)
 from hil.platform.params import PlatformParams, load_params
 
 # tests/socketcan needs a kernel with real vcan: tools/vcan/run-tier.sh runs it (natively, or in

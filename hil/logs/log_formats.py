@@ -19,6 +19,7 @@ from hil.errors import LogDamagedError
 from hil.logs.log_read import dbc_sha256
 from hil.logs.mf4_trc import Mf4Writer, TrcWriter, mf4_problem
 from hil.logs.record import McapRecorder
+from hil.mf4_deferred import load_mf4
 from hil.protocol.codec import Decoded, Protocol
 
 DEFAULT_BUS = "log"
@@ -35,6 +36,7 @@ def writer_for(out: str | Path) -> Any:
     it by the suffix; MF4 and TRC are :mod:`hil.logs.mf4_trc`'s subclasses."""
     suffix = Path(out).suffix.lower()
     if suffix == ".mf4":
+        load_mf4()  # deferred at `import hil` (hil.mf4_deferred); without asammdf: refused
         return Mf4Writer(str(out))
     if suffix == ".trc":
         return TrcWriter(str(out))
@@ -91,6 +93,8 @@ def import_log(
     infer_fd = suffix in FORMATS_WITHOUT_FD
     # ASC stores times relative to a start given to the millisecond: absolute ones from it
     options: dict[str, Any] = {"relative_timestamp": False} if suffix == ".asc" else {}
+    if suffix == ".mf4":
+        load_mf4()  # deferred at `import hil` (hil.mf4_deferred)
     reader = can.LogReader(str(source), **options)  # before the output: an unknown format
     with (
         reader,

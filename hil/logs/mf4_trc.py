@@ -26,12 +26,14 @@ import can.io.mf4
 from can.io.trc import TRCWriter
 from can.util import channel2int, len2dlc
 
+from hil.mf4_deferred import load_mf4
+
 MF4_INSTALL = "pip install 'stewart-hil[mf4]' (asammdf, as python-can[mf4])"
 
 
 def mf4_problem() -> str | None:
     """Why MF4 cannot be read or written here (asammdf missing), with the fix; else None."""
-    if getattr(can.io.mf4, "asammdf", None) is None:
+    if not load_mf4():
         return f"MF4 needs the asammdf package, which is not installed: {MF4_INSTALL}"
     return None
 
