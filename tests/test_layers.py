@@ -48,6 +48,7 @@ EMULATOR_MAY_IMPORT = (
     "hil.errors",
     "hil.config_file",
     "hil.bounded_log",
+    "hil.mf4_deferred",  # imported by hil/__init__.py, before python-can
 )
 
 _WITHOUT_EMULATOR = """
