@@ -22,7 +22,7 @@ drive holds its last command (CST zero-order hold, supervised by the drive's wat
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING
 
 import can
@@ -31,6 +31,7 @@ from hil.controllers.base import Desired, Exchange, LegUnit, Measurement
 from hil.node.drive import MODE_CST, all_ready
 from hil.node.joint_window import DesiredRows
 from hil.node.lifecycle import Phase
+from hil.node.setup import NodeSetup
 from hil.protocol.cia402 import CONTROLWORD, Command, State
 from hil.protocol.codec import COMMAND, EXCHANGE, UNIT, Protocol
 
@@ -42,9 +43,26 @@ CycleHook = Callable[[int, int, int, float, LegUnit], None]
 """Called after each command of the control law on the trajectory: (cycle, trajectory step,
 leg, force_n, unit) -- for logging only. The step is the cycle minus the activation cycle."""
 
+Framer = Callable[..., can.Message]
 CONTROLWORD_ENABLE_OPERATION = CONTROLWORD[Command.ENABLE_OPERATION]
 _INACTIVE, _ACTIVE, _STOPPING = Phase.INACTIVE, Phase.ACTIVE, Phase.STOPPING
 _OPERATION_ENABLED = State.OPERATION_ENABLED
+
+
+def _framers(
+    protocol: Protocol, fd: bool, legs: Iterable[int]
+) -> tuple[dict[int, Framer], dict[int, Framer]]:
+    """Typed encoders of the law's frames, one compiled call each (the same bytes as
+    encode_unit_frame / encode_command / encode_exchange): per leg the command's
+    (counter, force_n[, c_dq, c_dq_rate]) with mode and controlword fixed, and (classical)
+    the exchange's (counter, c_dq, c_dq_rate)."""
+    pattern = UNIT if fd else COMMAND
+    command = {
+        leg: protocol.framer(pattern, leg, mode=MODE_CST, controlword=CONTROLWORD_ENABLE_OPERATION)
+        for leg in legs
+    }
+    exchange = {} if fd else {leg: protocol.framer(EXCHANGE, leg) for leg in legs}
+    return command, exchange
 
 
 class Commander:
@@ -52,51 +70,34 @@ class Commander:
 
     def __init__(
         self,
-        protocol: Protocol,
+        setup: NodeSetup,
         ports: Mapping[int, LegPort],
         supervisor: Supervisor,
         send: Callable[[can.Message, int], None],
         *,
-        fd: bool,
-        period_s: float,
         force_limit_n: float,
         desired_rows: DesiredRows,
-        leg_count: int,
-        sync_master: bool,
         commands_seen: dict[int, set[int]],
         on_command: CycleHook | None,
     ) -> None:
-        self.protocol = protocol
+        protocol = self.protocol = setup.protocol
         self.ports = ports
         self.supervisor = supervisor
         self._send = send
-        self.fd = fd
-        self.period_s = period_s
+        self.fd = fd = setup.fd
+        self.period_s = setup.period_s
         self.force_limit_n = force_limit_n
         self.desired_rows = desired_rows
         self.steps = len(desired_rows)
-        self.sync_master = sync_master
+        self.sync_master = setup.sync_master
         self.on_command = on_command
         self._commands_seen = commands_seen
-        self._leg_count = leg_count
+        self._leg_count = setup.leg_count
         ex_msg = protocol.message((UNIT if fd else EXCHANGE).format(leg=1))
         self._c_dq_max = float(ex_msg.signal("c_dq").maximum)
         self._c_dq_rate_max = float(ex_msg.signal("c_dq_rate").maximum)
         self._gain_every = supervisor.gain_every
-        # typed encoders of the law's frames, one compiled call each (the same bytes as
-        # encode_unit_frame / encode_command / encode_exchange)
-        self._framers = {  # (counter, force_n[, c_dq, c_dq_rate]): mode and controlword fixed
-            leg: protocol.framer(
-                UNIT if fd else COMMAND,
-                leg,
-                mode=MODE_CST,
-                controlword=CONTROLWORD_ENABLE_OPERATION,
-            )
-            for leg in ports
-        }
-        self._exchange_framers = (
-            {} if fd else {leg: protocol.framer(EXCHANGE, leg) for leg in ports}
-        )
+        self._framers, self._exchange_framers = _framers(protocol, fd, ports)
 
     # --- before the law runs -------------------------------------------------------------------
     def dispatch(self, port: LegPort, m: Measurement, k: int) -> None:

@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from operator import attrgetter
 from typing import Any
 
 import can
@@ -43,16 +44,14 @@ from hil.errors import ConfigError
 from hil.node.commands import Commander, CycleHook
 from hil.node.drive import MODE_CST, Drive
 from hil.node.joint_window import DesiredRows, TabledRows
-from hil.node.lifecycle import Lifecycle, Phase
 from hil.node.monitor import Monitor
 from hil.node.network import NMT_OPERATIONAL, NMT_START, NMT_STOP, Network
 from hil.node.routing import LegPort, PortStats, Router, Routes, neighbours, routes
-from hil.node.safe_stop import Ramp, load_config
+from hil.node.safe_stop import load_config
+from hil.node.setup import NodeSetup
 from hil.node.supervisor import Supervisor
 from hil.protocol.cia402 import State
 from hil.protocol.codec import COMMAND, EMCY, UNIT, Decoded, Protocol
-from hil.protocol.fastpath import Receiver
-from hil.protocol.layout import COUNTER_SIGNAL
 
 __all__ = [
     "MODE_CST",
@@ -66,15 +65,11 @@ __all__ = [
     "neighbours",
 ]
 
-_FEEDBACK_ORDER = (COUNTER_SIGNAL, "status", "position_m", "velocity_m_s")
-_EXCHANGE_ORDER = (COUNTER_SIGNAL, "c_dq", "c_dq_rate")
-_UNIT_ORDER = (*_EXCHANGE_ORDER, "force_n")
-Handler = Callable[[Any, tuple[Any, ...]], None]
 
-
-def _never(msg: can.Message) -> None:
-    """The receiver of a frame without E2E: every frame takes the checked path."""
-    return None
+def _force_limit(protocol: Protocol, fd: bool, force_limit_n: float) -> float:
+    """The drives' force limit, within the command frame's force_n range."""
+    force_sig = protocol.message((UNIT if fd else COMMAND).format(leg=1)).signal("force_n")
+    return min(force_limit_n, float(force_sig.maximum), -float(force_sig.minimum))
 
 
 class ControllerNode:
@@ -100,63 +95,45 @@ class ControllerNode:
     ) -> None:
         self.protocol = protocol
         self.decoder = protocol.decoder()
-        self.fd = fd
-        self.period_s = period_s
-        self.sync_master = sync_master
-        self.leg_count = leg_count
+        self.fd, self.period_s = fd, period_s
+        self.sync_master, self.leg_count = sync_master, leg_count
+        setup = NodeSetup(protocol, self.decoder, fd, period_s, sync_master, leg_count)
         self.rejected: BoundedLog[str] = BoundedLog()  # details; counts in ``rejections``
         self.rejections: Counter[str] = Counter()
         self.own_echoes = 0
         self.emcy_received: BoundedLog[dict[str, int]] = BoundedLog()
-        force_sig = protocol.message((UNIT if fd else COMMAND).format(leg=1)).signal("force_n")
-        self.force_limit_n = min(force_limit_n, float(force_sig.maximum), -float(force_sig.minimum))
+        self.force_limit_n = _force_limit(protocol, fd, force_limit_n)
         # by trajectory step (hil.node.joint_window: evaluated in blocks as the run reaches them)
         self.desired_rows = desired if isinstance(desired, DesiredRows) else TabledRows(desired)
         self.steps = len(self.desired_rows)  # trajectory length, cycles
         self.drives = {leg: Drive(leg) for leg in range(1, leg_count + 1)}
         self.ports = self._make_ports(units)
-        self.network = Network(
-            bus,
-            protocol,
-            self.decoder,
-            fd=fd,
-            period_s=period_s,
-            sync_master=sync_master,
-            legs=self.ports,
-            leg_count=leg_count,
-        )
-        self.supervisor = self._make_supervisor(monitor, safe_stop, stroke_m, stop_at_end)
+        self.network = Network(bus, setup, self.ports)
+        self.supervisor = self._make_supervisor(setup, monitor, safe_stop, stroke_m, stop_at_end)
+        self._compose(setup, on_command)
+
+    def _compose(self, setup: NodeSetup, on_command: CycleHook | None) -> None:
+        """The command path and the router, and what the node listens to."""
         commands_seen: dict[int, set[int]] = {}  # master: cycle -> legs whose command is out
         self.commander = Commander(
-            protocol,
+            setup,
             self.ports,
             self.supervisor,
             self.network.send,
-            fd=fd,
-            period_s=period_s,
             force_limit_n=self.force_limit_n,
             desired_rows=self.desired_rows,
-            leg_count=leg_count,
-            sync_master=sync_master,
             commands_seen=commands_seen,
             on_command=on_command,
         )
-        table = routes(self.ports, protocol, fd=fd, leg_count=leg_count)
+        table = routes(self.ports, self.protocol, fd=self.fd, leg_count=self.leg_count)
         self.router = Router(
-            self.ports,
-            table,
-            self.commander,
-            self.supervisor,
-            self.drives,
-            fd=fd,
-            sync_master=sync_master,
-            commands_seen=commands_seen,
+            setup, self.ports, table, self.commander, self.supervisor, self.drives, commands_seen
         )
         self._emcy_ids = {
-            protocol.message(EMCY.format(leg=leg)).frame_id: leg for leg in self.drives
+            self.protocol.message(EMCY.format(leg=leg)).frame_id: leg for leg in self.drives
         }
         self._listened = self._subscriptions(table)
-        self._hot, self._hot_order = self._hot_frames(table)
+        self._hot, self._hot_order = self.router.hot_frames(self.decoder)
 
     def _make_ports(self, units: Mapping[int, LegUnit]) -> dict[int, LegPort]:
         ports: dict[int, LegPort] = {}
@@ -173,6 +150,7 @@ class ControllerNode:
 
     def _make_supervisor(
         self,
+        setup: NodeSetup,
         monitor: Mapping[str, Any] | None,
         safe_stop: Mapping[str, Any] | None,
         stroke_m: tuple[float, float],
@@ -188,13 +166,12 @@ class ControllerNode:
         name = "controller" + (" (SYNC master)" if self.sync_master else "")
         return Supervisor(
             f"{name} legs {sorted(self.ports)}",
+            setup,
             checks,
             load_config(safe_stop),
             ports=self.ports,
             drives=self.drives,
             desired_rows=self.desired_rows,
-            decoder=self.decoder,
-            period_s=self.period_s,
             stop_at_end=stop_at_end,
         )
 
@@ -210,32 +187,27 @@ class ControllerNode:
             ids |= set(table.commands)  # every leg's command, for needs_all_feedback units
         return frozenset(ids)
 
-    def _hot_frames(
-        self, table: Routes
-    ) -> tuple[dict[int, tuple[Receiver, Handler, Any]], dict[int, tuple[str, ...]]]:
-        """The hot path (handle()): a unit's own feedback and its neighbours' exchange frames,
-        decoded by the decoder's compiled receivers straight into the values the handler
-        takes; any frame that is not the common good one goes through decode() as before."""
-        hot: dict[int, tuple[Receiver, Handler, Any]] = {}
-        order: dict[int, tuple[str, ...]] = {}
-
-        def add(fid: int, names: tuple[str, ...], handler: Handler, target: Any) -> None:
-            layout = self.protocol.by_id(fid)
-            receive: Receiver = _never
-            if layout is not None and layout.is_e2e:  # (the contract has E2E on every one)
-                receive = self.decoder.receiver(layout.name, names)
-            hot[fid] = (receive, handler, target)
-            order[fid] = names
-
-        router = self.router
-        for fid, port in table.feedback.items():
-            add(fid, _FEEDBACK_ORDER, router.on_feedback, port)
-        for fid, (nb, listeners) in table.exchange.items():
-            entry = (nb, listeners, table.commands[fid] if self.fd else 0)
-            add(fid, _UNIT_ORDER if self.fd else _EXCHANGE_ORDER, router.on_exchange, entry)
-        return hot, order
-
     # --- the parts' state, as the runners read it ------------------------------------------------
+    cycle = property(attrgetter("router.cycle"), doc="The current cycle (-1: none yet).")
+    lifecycle = property(attrgetter("supervisor.lifecycle"))
+    phase = property(attrgetter("supervisor.phase"))
+    monitor = property(attrgetter("supervisor.monitor"))
+    finished = property(attrgetter("supervisor.finished"), doc="The stop is complete.")
+    stop_phase = property(attrgetter("supervisor.stop_phase"))
+    stop_reason = property(attrgetter("supervisor.stop_reason"))
+    stop_log = property(attrgetter("supervisor.stop_log"), doc="(cycle, stop phase entered)")
+    stop_config = property(attrgetter("supervisor.stop_config"))
+    stop_at_end = property(attrgetter("supervisor.stop_at_end"))
+    ramp = property(attrgetter("supervisor.ramp"))
+    on_command = property(attrgetter("commander.on_command"))
+    started = property(attrgetter("network.started"))
+    stopped = property(attrgetter("network.stopped"), doc="NMT stop received (not the master).")
+    present = property(attrgetter("network.present"), doc="Nodes whose heartbeat answered.")
+    expected_nodes = property(attrgetter("network.expected_nodes"))
+    sync_frame_id = property(attrgetter("network.sync_id"))
+    _exchange = property(attrgetter("router.routes.exchange"), doc="fid -> (leg, ports)")
+    _feedback_all = property(attrgetter("router.routes.feedback_all"), doc="fid -> (leg, ports)")
+
     @property
     def bus(self) -> can.BusABC:
         return self.network.bus
@@ -243,71 +215,6 @@ class ControllerNode:
     @bus.setter
     def bus(self, bus: can.BusABC) -> None:
         self.network.bus = bus
-
-    @property
-    def cycle(self) -> int:
-        return self.router.cycle
-
-    @property
-    def lifecycle(self) -> Lifecycle:
-        return self.supervisor.lifecycle
-
-    @property
-    def phase(self) -> Phase:
-        return self.supervisor.phase
-
-    @property
-    def monitor(self) -> Monitor:
-        return self.supervisor.monitor
-
-    @property
-    def finished(self) -> bool:
-        return self.supervisor.finished
-
-    @property
-    def stop_phase(self) -> str | None:
-        return self.supervisor.stop_phase
-
-    @property
-    def stop_reason(self) -> str:
-        return self.supervisor.stop_reason
-
-    @property
-    def stop_log(self) -> list[tuple[int, str]]:
-        return self.supervisor.stop_log
-
-    @property
-    def stop_config(self) -> Mapping[str, Any]:
-        return self.supervisor.stop_config
-
-    @property
-    def stop_at_end(self) -> bool:
-        return self.supervisor.stop_at_end
-
-    @property
-    def ramp(self) -> Ramp | None:
-        return self.supervisor.ramp
-
-    @property
-    def on_command(self) -> CycleHook | None:
-        return self.commander.on_command
-
-    @property
-    def started(self) -> bool:
-        return self.network.started
-
-    @property
-    def stopped(self) -> bool:
-        """NMT stop received (a node that is not the master)."""
-        return self.network.stopped
-
-    @property
-    def present(self) -> set[str]:
-        return self.network.present
-
-    @property
-    def expected_nodes(self) -> frozenset[str]:
-        return self.network.expected_nodes
 
     @property
     def watched_states(self) -> dict[int, State | None]:
@@ -320,18 +227,9 @@ class ControllerNode:
         return self.rejections["not_subscribed"]
 
     @property
-    def sync_frame_id(self) -> int:
-        return self.network.sync_id
-
-    @property
     def max_cycles(self) -> int:
         """Upper bound of the SYNC cycles of a run: enable handshake, trajectory, stop."""
         return self.supervisor.max_cycles(self.steps)
-
-    @property
-    def _exchange(self) -> dict[int, tuple[int, list[LegPort]]]:
-        """Frame id -> (neighbour leg, the ports that receive its exchange)."""
-        return self.router.routes.exchange
 
     def _send(self, msg: can.Message) -> None:
         self.network.send(msg, self.router.cycle)

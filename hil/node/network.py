@@ -23,6 +23,7 @@ from collections.abc import Iterable, Mapping
 import can
 
 from hil.bounded_log import BoundedLog
+from hil.node.setup import NodeSetup
 from hil.protocol.codec import (
     EXCHANGE,
     HEARTBEAT,
@@ -31,8 +32,6 @@ from hil.protocol.codec import (
     SYNC_FD,
     UNIT,
     UNIT_HEARTBEAT,
-    Decoder,
-    Protocol,
 )
 from hil.protocol.layout import COUNTER_SIGNAL
 from hil.protocol.sync import CycleUnwrapper
@@ -45,31 +44,20 @@ NMT_OPERATIONAL = 0x05
 class Network:
     """Bus, NMT and SYNC of one controller node hosting legs ``legs``."""
 
-    def __init__(
-        self,
-        bus: can.BusABC,
-        protocol: Protocol,
-        decoder: Decoder,
-        *,
-        fd: bool,
-        period_s: float,
-        sync_master: bool,
-        legs: Iterable[int],
-        leg_count: int,
-    ) -> None:
+    def __init__(self, bus: can.BusABC, setup: NodeSetup, legs: Iterable[int]) -> None:
+        protocol = self.protocol = setup.protocol
         self.bus = bus
-        self.protocol = protocol
-        self.decoder = decoder
-        self.fd = fd
-        self.period_s = period_s
-        self.sync_master = sync_master
+        self.decoder = setup.decoder
+        self.fd = fd = setup.fd
+        self.period_s = setup.period_s
+        self.sync_master = setup.sync_master
         self.legs = tuple(legs)
         self.nmt_id = protocol.message(NMT).frame_id
         self.sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
         self.started = False
         self.stopped = False  # NMT stop received (a node that is not the master)
         self.present: set[str] = set()  # nodes whose heartbeat answered the NMT start
-        self.heartbeats = self._heartbeat_ids(leg_count)
+        self.heartbeats = self._heartbeat_ids(setup.leg_count)
         self.expected_nodes = frozenset(self.heartbeats.values())
         self._sync_cycles = CycleUnwrapper()  # a non-master: the master's SYNC counters
         unit = UNIT if fd else EXCHANGE

@@ -22,15 +22,28 @@ units still waiting.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
+
+import can
 
 from hil.controllers.base import Desired, Exchange, LegUnit, Measurement
 from hil.node.drive import Drive
 from hil.node.joint_window import DesiredRows, LegColumn
 from hil.node.lifecycle import Phase
-from hil.protocol.codec import COMMAND, EXCHANGE, FEEDBACK, FEEDBACK_FD, UNIT, Decoded, Protocol
+from hil.node.setup import NodeSetup
+from hil.protocol.codec import (
+    COMMAND,
+    EXCHANGE,
+    FEEDBACK,
+    FEEDBACK_FD,
+    UNIT,
+    Decoded,
+    Decoder,
+    Protocol,
+)
+from hil.protocol.fastpath import Receiver
 from hil.protocol.layout import COUNTER_SIGNAL
 
 if TYPE_CHECKING:
@@ -39,6 +52,16 @@ if TYPE_CHECKING:
 
 _INACTIVE, _ACTIVE = Phase.INACTIVE, Phase.ACTIVE
 _NO_EXCHANGE = Exchange(0.0, 0.0)  # a neighbour never heard from (immutable, shared)
+_FEEDBACK_ORDER = (COUNTER_SIGNAL, "status", "position_m", "velocity_m_s")
+_EXCHANGE_ORDER = (COUNTER_SIGNAL, "c_dq", "c_dq_rate")
+_UNIT_ORDER = (*_EXCHANGE_ORDER, "force_n")
+Handler = Callable[[Any, tuple[Any, ...]], None]
+HotFrame = tuple[Receiver, Handler, Any]
+
+
+def _never(msg: can.Message) -> None:
+    """The receiver of a frame without E2E: every frame takes the checked path."""
+    return None
 
 
 def neighbours(leg: int, leg_count: int = 6) -> tuple[int, int]:
@@ -158,21 +181,19 @@ class Router:
 
     def __init__(
         self,
+        setup: NodeSetup,
         ports: dict[int, LegPort],
         table: Routes,
         commander: Commander,
         supervisor: Supervisor,
         drives: Mapping[int, Drive],
-        *,
-        fd: bool,
-        sync_master: bool,
         commands_seen: dict[int, set[int]],
     ) -> None:
         self.cycle = -1
         self.ports = ports
         self.routes = table
-        self.fd = fd
-        self.sync_master = sync_master
+        self.fd = setup.fd
+        self.sync_master = setup.sync_master
         self.supervisor = supervisor
         self.commander = commander
         self._drives = drives
@@ -184,6 +205,33 @@ class Router:
         self._prepare_and_send = commander.prepare_and_send
         self._try_finish = commander.try_finish
         self._dispatch = commander.dispatch
+
+    def hot_frames(
+        self, decoder: Decoder
+    ) -> tuple[dict[int, HotFrame], dict[int, tuple[str, ...]]]:
+        """The hot path (``ControllerNode.handle``): a unit's own feedback and its neighbours'
+        exchange frames, decoded by the decoder's compiled receivers straight into the values
+        the handler takes (frame id -> (receiver, handler, its first argument)); any frame
+        that is not the common good one goes through ``decode()`` (then the handler gets the
+        values in the order given per frame id)."""
+        hot: dict[int, HotFrame] = {}
+        order: dict[int, tuple[str, ...]] = {}
+
+        def add(fid: int, names: tuple[str, ...], handler: Handler, target: Any) -> None:
+            layout = decoder.protocol.by_id(fid)
+            receive: Receiver = _never
+            if layout is not None and layout.is_e2e:  # (the contract has E2E on every one)
+                receive = decoder.receiver(layout.name, names)
+            hot[fid] = (receive, handler, target)
+            order[fid] = names
+
+        table = self.routes
+        for fid, port in table.feedback.items():
+            add(fid, _FEEDBACK_ORDER, self.on_feedback, port)
+        for fid, (nb, listeners) in table.exchange.items():
+            entry = (nb, listeners, table.commands[fid] if self.fd else 0)
+            add(fid, _UNIT_ORDER if self.fd else _EXCHANGE_ORDER, self.on_exchange, entry)
+        return hot, order
 
     # --- the cycle -------------------------------------------------------------------------------
     def on_sync(self, cycle: int) -> None:
@@ -301,15 +349,15 @@ class Router:
         if other is not None:
             self._watch_state(other, result)
             return
-        leg = self._command_ids.get(fid)
-        if leg is None or result.counter is None:
+        sender = self._command_ids.get(fid)
+        if sender is None or result.counter is None:
             return
         if self.sync_master:
-            self.note_command(leg, int(result.counter))
+            self.note_command(sender, int(result.counter))
         if self._command_watch:
             commanded = (self.cycle_of(int(result.counter)), float(result.values["force_n"]))
             for p in self._command_watch:
-                p.commands[leg] = commanded
+                p.commands[sender] = commanded
 
     def _watch_state(self, leg: int, fb: Decoded) -> None:
         """A drive another node commands: its state is kept (the master ends the run on it);

@@ -36,8 +36,9 @@ from hil.node.joint_window import DesiredRows
 from hil.node.lifecycle import Lifecycle, Phase
 from hil.node.monitor import Monitor, Trip
 from hil.node.safe_stop import Ramp
+from hil.node.setup import NodeSetup
 from hil.protocol.cia402 import CONTROLWORD, Command, State
-from hil.protocol.codec import Decoder, Reason
+from hil.protocol.codec import Reason
 
 if TYPE_CHECKING:
     from hil.node.routing import LegPort
@@ -60,26 +61,25 @@ class Supervisor:
     def __init__(
         self,
         name: str,
+        setup: NodeSetup,
         monitor: Monitor,
         stop_config: Mapping[str, Any],
         *,
         ports: Mapping[int, LegPort],
         drives: Mapping[int, Drive],
         desired_rows: DesiredRows,
-        decoder: Decoder,
-        period_s: float,
         stop_at_end: bool,
     ) -> None:
         self.lifecycle = Lifecycle(name)
         self.monitor = monitor
         self.stop_config = stop_config
         self.stop_at_end = stop_at_end
-        self.period_s = period_s
+        self.period_s = setup.period_s
         self._ports = ports
         self._drives = drives  # every leg's: the master ends the run when all are braked
         self._rows = desired_rows
         self._steps = len(desired_rows)
-        self._decoder = decoder
+        self._decoder = setup.decoder
         self.ramp: Ramp | None = None
         self.stop_phase: str | None = None  # "ramp", "hold", "quick_stop", "disable"
         self.stop_reason = ""
@@ -91,13 +91,17 @@ class Supervisor:
         self.overruns = 0
         self._events_seen: dict[str, int] = {}
         self._events_marker = (0, 0, 0)  # decoder events + overruns at the last cycle's end
-        # the command path's thresholds, read once (``saturated_legs``: the monitor's own set)
+        self._read_thresholds(monitor)
+        self._refresh()
+
+    def _read_thresholds(self, monitor: Monitor) -> None:
+        """What the command path compares every frame, read once (``saturated_legs``: the
+        monitor's own set, which it updates in place)."""
         self.force_limit_n = monitor.force_limit_n
         self.tracking_limit_m = monitor.tracking_limit_m
         self.saturated_legs = monitor.saturated_legs
         self.gain_every = int(monitor.config["gains"]["every_cycles"])
         self._check_feedback = monitor.feedback
-        self._refresh()
 
     def _refresh(self) -> None:
         """The attributes the command path reads every frame, after a change."""
