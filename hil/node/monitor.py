@@ -1,7 +1,10 @@
 """Per-cycle monitoring of the controller node: each check has a threshold and a reaction.
 
 Every check runs every cycle on what the node decoded from the bus and what its control law
-produced; a check that trips returns a :class:`Trip` and the node applies its reaction:
+produced; only the node's supervisor (:mod:`hil.node.supervisor`) asks: once per cycle
+(:meth:`Monitor.end_of_cycle`, :meth:`Monitor.enable_timeout`) and in the frame where the
+reaction must precede a command (:meth:`Monitor.feedback`, :meth:`Monitor.command`, ...). A
+check that trips returns a :class:`Trip` and the supervisor applies its reaction:
 
 * ``warn`` -- logged and counted, the run goes on;
 * ``safe_stop`` (the default) -- controlled deceleration to hold, then quick stop and brake

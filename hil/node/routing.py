@@ -280,11 +280,17 @@ class Router:
             port.stats.feedback_missing += 1  # a second frame for this cycle: not used
             return
         counter, status, q_m, q_dot_m_s = values
-        m = self.accept_feedback(port, counter, status, q_m, q_dot_m_s)
-        if m is None:
+        if k < 0 or counter != k % 16 or port.fed_cycle == k:
+            self.accept_feedback(port, counter, status, q_m, q_dot_m_s)  # counts a late one
             port.stats.feedback_missing += 1
             return
-        if self.supervisor.phase is _ACTIVE:  # the common case of dispatch()
+        # accept_feedback(), the common case inline: this cycle's first valid feedback
+        port.fed_cycle = k
+        state = port.drive.status(status)
+        m = port.measurement = Measurement(float(q_m), float(q_dot_m_s))
+        sup = self.supervisor
+        sup.feedback(k, port, m, state)  # the checks whose reaction comes before the command
+        if sup.phase is _ACTIVE:  # the common case of dispatch()
             self._prepare_and_send(port, m, k)
         else:
             self._dispatch(port, m, k)
