@@ -232,6 +232,7 @@ class ControllerNode:
         return self.supervisor.max_cycles(self.steps)
 
     def _send(self, msg: can.Message) -> None:
+        """Send ``msg`` as a frame of the current cycle (through the network part)."""
         self.network.send(msg, self.router.cycle)
 
     def step_of(self, cycle: int) -> int | None:

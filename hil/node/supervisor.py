@@ -275,7 +275,7 @@ class Supervisor:
         if self.stop_phase in ("ramp", "hold"):
             ramp = self.ramp
             if ramp is not None and cycle > ramp.end_cycle:
-                self.stop_phase = "hold"
+                self.stop_phase = "hold"  # the law still drives the legs: nothing to refresh
                 if cycle > ramp.end_cycle + cfg["hold_cycles"]:
                     self._enter("quick_stop", cycle)
         elif self.stop_phase == "quick_stop":
