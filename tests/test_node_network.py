@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
+from collections.abc import Iterator
 
 import can
 import pytest
@@ -20,7 +21,7 @@ _channels = itertools.count()
 
 
 @pytest.fixture
-def buses() -> tuple[can.BusABC, can.BusABC]:
+def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
     channel = f"node-network-test-{next(_channels)}"
     with (
         can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as node_bus,
@@ -88,8 +89,10 @@ def test_another_node_answers_nmt_and_ends_on_stop(
     assert net.stopped
 
 
-def test_the_sync_consumer_unwraps_and_refuses_a_repeat() -> None:
-    net = _network(can.Bus(interface="virtual", channel="node-network-sync"), master=False)
+def test_the_sync_consumer_unwraps_and_refuses_a_repeat(
+    buses: tuple[can.BusABC, can.BusABC],
+) -> None:
+    net = _network(buses[0], master=False)
     rejections: Counter[str] = Counter()
     rejected: BoundedLog[str] = BoundedLog()
     cycles = [net.sync_cycle(c, -1, rejections, rejected) for c in (1, 2, 3)]
@@ -97,7 +100,6 @@ def test_the_sync_consumer_unwraps_and_refuses_a_repeat() -> None:
     assert net.sync_cycle(3, 2, rejections, rejected) is None  # a repeat: ignored
     assert rejections == Counter({"stale_sync": 1}) and "a repeat or an older SYNC" in rejected[0]
     assert net.sync_cycle(5, 2, rejections, rejected) == 4  # one lost: a cycle skipped
-    net.bus.shutdown()
 
 
 def test_every_frame_carries_its_cycles_time_and_our_echo_is_expected(
