@@ -17,20 +17,19 @@ Two additions for experiments beyond the paper (both off by default):
   in lock-step it is the plant's clock (one period per SYNC), so losing it would stop physical
   time, which no rig does. The nodes' own counters (missing feedback, stale neighbours, held
   commands, counter gaps) show the losses; ``stats["frames_dropped"]`` counts them.
+
+The parts, each in its own module (their names are importable from here too):
+:mod:`hil.runs.bus_config` (which bus, its order of frames, its losses), :mod:`hil.runs.setup`
+(what a run derives from its configuration, the participants built from it) and
+:mod:`hil.runs.collect` (the recorder tap, the run log's collector). This module owns the
+configuration (:class:`LoopConfig`), the result and the loop itself.
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
-import itertools
 import math
-import os
-import queue
-import random
-import threading
 import time
-from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,130 +37,35 @@ from typing import Any
 
 import can
 import numpy as np
-from can.interfaces.virtual import VirtualBus
 
-from hil.bus.opener import open_python_can, where
-from hil.controllers.base import (
-    MODEL_PARAMS_KEY,
-    LegUnit,
-    is_model_based,
-    make_leg_units,
-)
-from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
-from hil.errors import ConfigError, HilError, RunError
+from hil.errors import RunError
 from hil.logs.record import McapRecorder, record_truth
-from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
-from hil.node.controller_node import ControllerNode, CycleHook
-from hil.node.joint_window import JointWindow
-from hil.node.trajectory import JointTrajectory, WorkspaceTrajectory, paper_trajectory
-from hil.platform.errors import ParameterError
-from hil.platform.kinematics import Kinematics
-from hil.platform.params import (
-    PlatformParams,
-    default_params_path,
-    params_from_dict,
-    read_params_file,
-)
+from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog
+from hil.node.trajectory import WorkspaceTrajectory
 from hil.protocol.cia402 import State
-from hil.protocol.codec import SYNC, SYNC_FD, Decoded, Protocol
+from hil.protocol.codec import SYNC, SYNC_FD, Protocol
 from hil.protocol.profiles import Profile
-from hil.protocol.schedule import heartbeat_due
+from hil.runs.bus_config import BusConfig as BusConfig
+from hil.runs.bus_config import FrameDropper as FrameDropper
+from hil.runs.bus_config import OrderedVirtualBus as OrderedVirtualBus
+from hil.runs.collect import GAIN_KEYS as GAIN_KEYS
+from hil.runs.collect import RecorderTap as RecorderTap
+from hil.runs.collect import RunLogger as RunLogger
 from hil.runs.run_config import check_loop_config
-from plant_emulator.drive import DrivenPlant
+from hil.runs.setup import RunSetup as RunSetup
+from hil.runs.setup import build_trajectory as build_trajectory
+from hil.runs.setup import make_controller as make_controller
+from hil.runs.setup import make_driven_plant as make_driven_plant
+from hil.runs.setup import make_emulator as make_emulator
+from hil.runs.setup import make_fault_plan as make_fault_plan
+from hil.runs.setup import overridden_params as overridden_params
+from hil.runs.setup import prepare as prepare
 from plant_emulator.faults import FaultPlan
-from plant_emulator.node import EmulatorNode, TruthHook
-from plant_emulator.plant import Plant
 
 DEFAULT_PROFILE = "fd-1M-8M"
 _BRAKED_STATES = frozenset({State.SWITCH_ON_DISABLED, State.FAULT, State.NOT_READY_TO_SWITCH_ON})
 KERNEL_QUIET_S = 0.0005
 KERNEL_GIVE_UP_S = 2.0
-GAIN_KEYS = ("K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
-_channel_ids = itertools.count()
-
-
-class OrderedVirtualBus(VirtualBus):
-    """python-can's virtual bus with one global order of frames, as a real bus has.
-
-    ``VirtualBus.send`` copies a frame into each receiver's queue one after another; two
-    threads sending at the same time (the participants of the threaded multi-process tests)
-    can interleave there, so that two receivers see the same two frames in different orders
-    -- which no CAN bus does. Sending under one lock per process restores a single order."""
-
-    _send_lock = threading.Lock()
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """:meth:`VirtualBus.send` with a shallow copy of the frame (and of its payload)
-        for each receiver instead of a ``deepcopy``: the same frame for a fifth of the cost
-        (about 2 us instead of 11), which a 1 kHz loop pays some twenty times per cycle."""
-        self._check_if_open()
-        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
-        full = False
-        with OrderedVirtualBus._send_lock:
-            for bus_queue in self.channel:
-                own = bus_queue is self.queue
-                if own and not self.receive_own_messages:
-                    continue
-                msg_copy = copy.copy(msg)
-                msg_copy.data = bytearray(msg.data)
-                msg_copy.timestamp = timestamp
-                msg_copy.channel = self.channel_id
-                msg_copy.is_rx = not own
-                try:
-                    bus_queue.put(msg_copy, block=True, timeout=timeout)
-                except queue.Full:
-                    full = True
-        if full:
-            raise can.CanOperationError("Could not send message to one or more recipients")
-
-
-@dataclass(frozen=True)
-class BusConfig:
-    """python-can's own conventions: ``interface`` and ``channel`` (None: a fresh virtual one).
-
-    :meth:`open` is where every command opens every bus: the in-process ones here, any other
-    through :func:`hil.bus.opener.open_python_can` (checked first, each failure one line)."""
-
-    interface: str = "virtual"
-    channel: str | None = None
-
-    def open(
-        self,
-        *,
-        fd: bool,
-        can_filters: list[dict[str, Any]] | None = None,
-        receive_own_messages: bool = False,
-        wall_clock: bool = False,
-    ) -> can.BusABC:
-        """Open one participant's bus. ``wall_clock`` (realtime runs): python-can's virtual
-        bus stamps each frame with the wall time it was sent, as a kernel stamps received
-        frames; otherwise it keeps the simulated time stamps the nodes set (lock-step)."""
-        channel = self.channel
-        in_process = self.interface in ("virtual", "socketpair")
-        if channel is None and not in_process:
-            raise ConfigError(
-                f"{where(self.interface, channel)}: needs a channel (--channel, e.g. vcan0 or "
-                "can0 for socketcan)"
-            )
-        if channel is None:
-            channel = f"stewart-hil-{os.getpid()}-{next(_channel_ids)}"
-            object.__setattr__(self, "channel", channel)
-        kwargs: dict[str, Any] = {"fd": fd, "receive_own_messages": receive_own_messages}
-        if self.interface == "virtual":
-            kwargs["preserve_timestamps"] = not wall_clock  # simulated: deterministic logs
-            # python-can filters a virtual bus in software, inside recv(): a frame that does
-            # not match makes recv(timeout=0) return None although more frames wait, which
-            # would end a lock-step drain early. Filters only save wake-ups where a kernel
-            # applies them (SocketCAN); here every node checks identifiers itself anyway.
-            can_filters = None
-        if self.interface == "virtual":
-            return OrderedVirtualBus(channel=channel, can_filters=can_filters, **kwargs)
-        if self.interface == "socketpair":  # the realtime demo's emulator child process
-            from hil.bus.pair_bus import PairBus
-
-            return PairBus(channel, can_filters=can_filters, **kwargs)
-        # every other interface: checked before and translated on failure (hil.bus.opener)
-        return open_python_can(self.interface, channel, can_filters=can_filters, **kwargs)
 
 
 @dataclass
@@ -220,73 +124,6 @@ class RunResult:
         }
 
 
-class RecorderTap:
-    """A passive participant with its own bus: sees every frame, records raw and decoded.
-
-    It keeps the first ``keep`` payloads of each identifier (``frames``) and the sha256 of
-    every payload sequence (:meth:`digests`): hashed at the end while every payload is kept,
-    and from the first one past ``keep`` on as they come (so a run of hours holds ``keep``
-    payloads per identifier, and its digests are exact)."""
-
-    def __init__(
-        self,
-        bus: can.BusABC,
-        protocol: Protocol,
-        recorder: McapRecorder | None,
-        bus_name: str,
-        *,
-        keep: int = RUNLOG_MAX_ROWS,
-    ) -> None:
-        self.bus = bus
-        self.decoder = protocol.decoder()
-        self.recorder = recorder
-        self.bus_name = bus_name
-        self.frames: dict[int, list[bytes]] = {}
-        self.keep = keep
-        self.not_kept = 0
-        self._overflow: dict[int, Any] = {}  # identifier -> sha256 of its payloads so far
-        self.count = 0
-        self._units = {lay.name: {s.name: s.unit for s in lay.signals} for lay in protocol.messages}
-
-    def digests(self) -> dict[int, str]:
-        """sha256 of each identifier's payload sequence, every frame included."""
-        out = {}
-        for fid, payloads in self.frames.items():
-            running = self._overflow.get(fid)
-            out[fid] = (
-                running.copy().hexdigest()
-                if running is not None
-                else hashlib.sha256(b"".join(payloads)).hexdigest()
-            )
-        return out
-
-    def handle(self, msg: can.Message) -> None:
-        self.count += 1
-        data = bytes(msg.data)
-        kept = self.frames.get(msg.arbitration_id)
-        if kept is None:
-            kept = self.frames[msg.arbitration_id] = []
-        if len(kept) < self.keep:
-            kept.append(data)
-        else:
-            running = self._overflow.get(msg.arbitration_id)
-            if running is None:  # the kept ones first, then every later payload as it comes
-                running = self._overflow[msg.arbitration_id] = hashlib.sha256(b"".join(kept))
-            running.update(data)
-            self.not_kept += 1
-        if self.recorder is None:
-            return
-        self.recorder.record_frame(self.bus_name, msg)
-        result = self.decoder.decode(msg)
-        if isinstance(result, Decoded):
-            self.recorder.record_signals(
-                f"/can/{self.bus_name}/{result.name}",
-                msg.timestamp,
-                {k: float(v) for k, v in result.values.items()},
-                self._units.get(result.name),
-            )
-
-
 def run_metadata(
     cfg: LoopConfig,
     profile: Profile,
@@ -320,31 +157,6 @@ def run_metadata(
         "dbc_path": "" if cfg.dbc_path is None else str(cfg.dbc_path),
         **extra,
     }
-
-
-def build_trajectory(cfg: LoopConfig) -> WorkspaceTrajectory:
-    return cfg.trajectory if cfg.trajectory is not None else paper_trajectory(blend_s=cfg.blend_s)
-
-
-@dataclass(frozen=True)
-class RunSetup:
-    """Everything a participant derives from the configuration, identically in every process."""
-
-    profile: Profile
-    protocol: Protocol
-    params: PlatformParams
-    workspace: WorkspaceTrajectory
-    desired: JointWindow  # the joint trajectory by step, evaluated in blocks (bounded memory)
-    start_pose: np.ndarray
-    plant_params: PlatformParams | None = None  # None: the plant is ``params`` too
-
-    @property
-    def period_s(self) -> float:
-        return self.profile.period_s
-
-    @property
-    def cycles(self) -> int:
-        return len(self.desired)
 
 
 RUN_TABLES = ("monitor", "safe_stop", "faults")
@@ -381,269 +193,7 @@ def load_run_config(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def overridden_params(path: str | Path | None, overrides: Mapping[str, object]) -> PlatformParams:
-    """The parameter file at ``path`` (None: the shipped one) with dotted-key ``overrides``,
-    validated like any parameter file; a key that is not in the file is refused."""
-    source = Path(path) if path is not None else default_params_path()
-    data = read_params_file(source)
-    for key, value in overrides.items():
-        *tables, leaf = key.split(".")
-        node: Any = data
-        for name in tables:
-            node = node.get(name) if isinstance(node, dict) else None
-        if not isinstance(node, dict) or leaf not in node:
-            raise ParameterError(f"plant override '{key}': value {value!r} names no parameter")
-        node[leaf] = value
-    label = ", ".join(f"{k}={v}" for k, v in overrides.items())
-    return params_from_dict(data, source=f"{source} with plant overrides {label}")
-
-
-def prepare(cfg: LoopConfig) -> RunSetup:
-    """Validate the configuration (bus budget included) and derive the run's fixed data."""
-    checked = check_loop_config(cfg)
-    profile, protocol, params = checked.profile, checked.protocol, checked.params
-    workspace = build_trajectory(cfg)
-    kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
-    joint = JointTrajectory(workspace, kinematics)
-    steps = joint.step_count(profile.period_s, workspace.start_s + cfg.duration_s)
-    desired = JointWindow(joint, profile.period_s, steps)
-    desired.check_stroke((params.stroke_min_m, params.stroke_max_m))
-    if isinstance(cfg.log_max_rows, bool) or not isinstance(cfg.log_max_rows, int):
-        raise HilError(f"log_max_rows: value {cfg.log_max_rows!r} must be an integer >= 1")
-    if cfg.log_max_rows < 1:
-        raise HilError(f"log_max_rows: value {cfg.log_max_rows!r} is below the limit 1")
-    start = workspace.sample(workspace.start_s)[0] if cfg.initial_pose is None else cfg.initial_pose
-    plant_params = checked.plant_params
-    return RunSetup(
-        profile,
-        protocol,
-        params,
-        workspace,
-        desired,
-        np.asarray(start, dtype=float),
-        plant_params,
-    )
-
-
-def make_driven_plant(setup: RunSetup, cfg: LoopConfig) -> DrivenPlant:
-    params = setup.plant_params if setup.plant_params is not None else setup.params
-    plant = Plant(params, substeps=cfg.substeps)
-    plant.set_state(setup.start_pose)
-    return DrivenPlant(plant)
-
-
-def make_fault_plan(setup: RunSetup, cfg: LoopConfig) -> FaultPlan | None:
-    """The run's [faults] table as a seeded plan (None: no faults configured)."""
-    if not cfg.faults:
-        return None
-    return FaultPlan.from_config(cfg.faults, period_s=setup.period_s, protocol=setup.protocol)
-
-
-def make_emulator(
-    setup: RunSetup,
-    driven: DrivenPlant,
-    *,
-    on_truth: TruthHook | None = None,
-    faults: FaultPlan | None = None,
-) -> EmulatorNode:
-    """The six drives (the caller attaches the bus, wrapped by ``faults.wrap`` if any)."""
-    profile = setup.profile
-    return EmulatorNode(
-        driven,
-        None,  # type: ignore[arg-type]
-        setup.protocol,
-        fd=profile.fd,
-        period_s=setup.period_s,
-        on_truth=on_truth,
-        heartbeat_due=lambda leg, cycle: heartbeat_due(profile, leg, cycle),
-        feedback_filter=None if faults is None else faults.feedback_filter,
-        on_cycle=None if faults is None else faults.on_cycle,
-    )
-
-
-def make_controller(
-    setup: RunSetup,
-    cfg: LoopConfig,
-    *,
-    legs: Sequence[int] = (1, 2, 3, 4, 5, 6),
-    sync_master: bool = True,
-    on_command: CycleHook | None = None,
-) -> ControllerNode:
-    """The leg units ``legs`` of controller ``cfg.controller`` (the caller attaches the bus)."""
-    config = dict(cfg.controller_config)
-    if is_model_based(cfg.controller) and cfg.params_path is not None:
-        config.setdefault(MODEL_PARAMS_KEY, str(cfg.params_path))  # the controller's model
-    units = make_leg_units(cfg.controller, config, period_s=setup.period_s)
-    params = setup.params
-    return ControllerNode(
-        {leg: units[leg - 1] for leg in legs},
-        setup.desired,
-        None,  # type: ignore[arg-type]
-        setup.protocol,
-        fd=setup.profile.fd,
-        period_s=setup.period_s,
-        force_limit_n=params.drive.force_limit_n,
-        sync_master=sync_master,
-        on_command=on_command,
-        stroke_m=(params.stroke_min_m, params.stroke_max_m),
-        monitor=cfg.monitor,
-        safe_stop=cfg.safe_stop,
-        stop_at_end=cfg.stop_at_end,
-    )
-
-
 Injector = Callable[[int], Sequence[can.Message]]
-
-
-class FrameDropper:
-    """Seeded, deterministic frame loss: frame (cycle, identifier) is lost with ``rate``.
-
-    The decision for a frame is drawn once, when a receiver first sees it, and then holds for
-    every receiver (the frame is lost on the bus, not by one node). Lock-step delivers frames in
-    a fixed order, so the same seed loses the same frames on every run. The cycle of a frame is
-    its simulated time stamp over the period (every node stamps its frames so).
-    """
-
-    def __init__(
-        self, rate: float, seed: int, period_s: float, exempt: set[int], *, horizon: int = 64
-    ) -> None:
-        self.rate = rate
-        self.period_s = period_s
-        self.exempt = frozenset(exempt)
-        self._rng = random.Random(seed)
-        self._decided: dict[tuple[int, int], bool] = {}
-        self.dropped: Counter[int] = Counter()
-        # decisions older than ``horizon`` cycles are forgotten (bounded memory): no receiver
-        # sees a frame that late (the caller adds the longest delay a fault plan holds one)
-        self.horizon = horizon
-        self._pruned_at = 0
-
-    def drops(self, msg: can.Message) -> bool:
-        fid = msg.arbitration_id
-        if fid in self.exempt:
-            return False
-        cycle = round(msg.timestamp / self.period_s)
-        key = (cycle, fid)
-        lost = self._decided.get(key)
-        if lost is None:
-            lost = self._decided[key] = self._rng.random() < self.rate
-            if lost:
-                self.dropped[fid] += 1
-            if cycle - self._pruned_at > self.horizon:
-                self._prune(cycle - self.horizon)
-        return lost
-
-    @property
-    def decisions_kept(self) -> int:
-        """Frames whose decision is still held (at most about ``horizon`` cycles' worth)."""
-        return len(self._decided)
-
-    def _prune(self, oldest: int) -> None:
-        self._decided = {k: v for k, v in self._decided.items() if k[0] >= oldest}
-        self._pruned_at = oldest + self.horizon
-
-
-class RunLogger:
-    """What the demo's figures and Table 2 read, collected from the participants' hooks: the
-    plant's pose at every SYNC (``on_truth``, emulator side) and, per trajectory step, each
-    leg's force, coupling, adaptive gains and estimates (``on_command``, controller side).
-
-    Bounded (:mod:`hil.logs.runlog`): a run of more than ``max_rows`` trajectory steps keeps every
-    ``every``-th cycle only (cycles that are multiples of ``every``, on both sides, so a row's
-    pose and force are of the same cycle); the arrays are sized for at most ``max_rows`` rows."""
-
-    def __init__(self, setup: RunSetup, max_rows: int = RUNLOG_MAX_ROWS) -> None:
-        self.setup = setup
-        n = setup.cycles
-        self.every = every = log_every(n, max_rows)
-        rows = -(-n // every)
-        self.truth: list[np.ndarray] = []  # pose at every kept SYNC (handshake, stop included)
-        self.force = np.zeros((rows, 6))
-        self.coupling = np.ones((rows, 6))
-        self.gains = {k: np.zeros((rows, 6)) for k in GAIN_KEYS}
-        self.estimates = np.full((rows, 6, len(ESTIMATE_KEYS)), np.nan)  # per leg unit (A-S)
-
-    def keeps(self, cycle: int) -> bool:
-        """Whether the log keeps SYNC cycle ``cycle``."""
-        return cycle % self.every == 0
-
-    def on_truth(self, cycle: int, t_s: float, p: np.ndarray, f_applied: np.ndarray) -> None:
-        every = self.every
-        if cycle % every:
-            return
-        index = cycle // every
-        truth = self.truth
-        while len(truth) <= index:
-            truth.append(p)
-
-    def on_command(self, cycle: int, step: int, leg: int, f: float, unit: LegUnit) -> None:
-        every = self.every
-        if every == 1:
-            row = step
-        elif cycle % every:
-            return
-        else:  # the kept cycles from the activation (cycle - step) on, one row each
-            row = cycle // every + (cycle - step) // -every  # cycle/every - ceil(active/every)
-        if row < len(self.force):
-            self.force[row, leg - 1] = f
-            state = unit.state()
-            self.coupling[row, leg - 1] = state.get("c", 1.0)
-            for key in GAIN_KEYS:
-                if key in state:
-                    self.gains[key][row, leg - 1] = state[key]
-            if ESTIMATE_KEYS[0] in state:
-                self.estimates[row, leg - 1] = [state[key] for key in ESTIMATE_KEYS]
-
-    def build(
-        self, active: int | None, plant_params: PlatformParams
-    ) -> tuple[RunLog, dict[str, float] | None]:
-        """The run's log from the activation cycle on, and (A-S) the replicas' spread."""
-        setup = self.setup
-        window, workspace = setup.desired, setup.workspace
-        n = setup.cycles
-        truth = self.truth
-        every = self.every
-        first = 0 if active is None else -(active // -every)  # index of the first kept cycle
-        offset = 0 if active is None else first * every - active  # its trajectory step
-        n_log = 0 if active is None else max(0, min(-((offset - n) // every), len(truth) - first))
-        steps = offset + every * np.arange(n_log)
-        pose = np.array(truth[first : first + n_log]).reshape(-1, 6)
-        table_times = window.times(steps)
-        kinematics = Kinematics(plant_params.base_joints_m, plant_params.top_joints_m)
-        q = np.array([kinematics.inverse(p) for p in pose]).reshape(-1, 6)
-        pose_desired = workspace.sample_many(table_times)[0]
-        log = RunLog(
-            table_times.copy(),
-            pose,
-            pose_desired,
-            q,
-            window.evaluate(steps)[0],
-            self.force[:n_log],
-            self.coupling[:n_log],
-            gains={k: v[:n_log] for k, v in self.gains.items() if np.any(v)},
-            every_cycles=every,
-        )
-        estimates = self.estimates[:n_log]
-        replica_spread = None
-        if not np.all(np.isnan(estimates)):
-            # leg 1's replica (a cycle without its command holds the previous estimate)
-            est = estimates[:, 0].copy()
-            for k in range(1, n_log):
-                if np.isnan(est[k, 0]):
-                    est[k] = est[k - 1]
-            log.estimates = est
-            log.estimate_labels = list(PARAMETER_LABELS)
-            log.estimate_truth = true_parameters(plant_params)
-            # how far the six replicas' estimates drift apart (0 on a lossless bus)
-            rel = np.abs(estimates - estimates[:, :1]) / np.abs(est[:, None])
-            per_cycle = np.nan_to_num(rel, nan=0.0).max(axis=(1, 2))
-            late = per_cycle[table_times >= workspace.start_s + 1.0 - 1e-12]
-            replica_spread = {
-                "max": float(per_cycle.max()),
-                "max_after_1s": float(late.max()) if late.size else 0.0,
-                "end": float(per_cycle[-1]),
-            }
-        return log, replica_spread
 
 
 def run_lockstep(
