@@ -45,6 +45,7 @@ from hil.node.trajectory import WorkspaceTrajectory
 from hil.protocol.cia402 import State
 from hil.protocol.codec import SYNC, SYNC_FD, Protocol
 from hil.protocol.profiles import Profile
+from hil.runs.bus_config import DELIVERS_IN_SEND
 from hil.runs.bus_config import BusConfig as BusConfig
 from hil.runs.bus_config import FrameDropper as FrameDropper
 from hil.runs.bus_config import OrderedVirtualBus as OrderedVirtualBus
@@ -280,7 +281,7 @@ def run_lockstep(
         # kernel bus (SocketCAN) delivers a moment later, so there the loop also waits until
         # the step is done and the bus has been quiet for KERNEL_QUIET_S (bounded by
         # KERNEL_GIVE_UP_S, after which the deadline hook closes the cycle as usual).
-        kernel_bus = cfg.bus.interface != "virtual"
+        kernel_bus = cfg.bus.interface not in DELIVERS_IN_SEND
 
         def settle(done: Callable[[], bool], quiet_s: float = KERNEL_QUIET_S) -> None:
             drain()
