@@ -69,6 +69,7 @@ from hil.errors import EncodeError
 from hil.platform.errors import StateError
 from hil.protocol.cia402 import EmcyCode, EmcyReason, ErrorRegister, State, statusword
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
+from hil.protocol.layout import COUNTER_SIGNAL
 from hil.protocol.sync import first_cycle, unwrap
 from plant_emulator.brake import LegMode
 from plant_emulator.drive import DrivenPlant, FloatArray
@@ -99,6 +100,7 @@ _STATUSWORD = {(s, w): statusword(s, warning=w) for s in State for w in (False, 
 _STATUSWORD_BY_NAME = {s.name: (_STATUSWORD[s, False], _STATUSWORD[s, True]) for s in State}
 # the two RAMP_STATES, which _physics tests by identity (no hashing)
 _QUICK_STOP, _FAULT_REACTION = State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE
+_COMMAND_ORDER = ("force_n", "controlword", "mode", COUNTER_SIGNAL)  # the commands' hot path
 
 
 def brake_release_periods(brake_release_s: float, period_s: float) -> int:
@@ -154,8 +156,13 @@ class EmulatorNode:
         self.stopped = False
         self.killed = False
         cmd_pattern = UNIT if fd else COMMAND
-        self._cmd_ids = {
-            protocol.message(cmd_pattern.format(leg=leg)).frame_id: leg for leg in legs
+        commands = [protocol.message(cmd_pattern.format(leg=leg)) for leg in legs]
+        self._cmd_ids = {layout.frame_id: leg for layout, leg in zip(commands, legs, strict=True)}
+        # a good command with the next alive counter, counted as decode() would (else decode())
+        self._cmd_hot = {
+            layout.frame_id: (leg, self.decoder.receiver(layout.name, _COMMAND_ORDER))
+            for layout, leg in zip(commands, legs, strict=True)
+            if layout.is_e2e
         }
         n = len(legs)
         self._pending: dict[int, tuple[float, int, int]] = {}  # leg -> (force, cw, mode)
@@ -226,6 +233,12 @@ class EmulatorNode:
         if self.stopped:
             self.rejections_other["stopped"] += 1
             return
+        hot = self._cmd_hot.get(frame_id)
+        if hot is not None:
+            got = hot[1](msg)
+            if got is not None:
+                self._pending[hot[0]] = (float(got[0]), int(got[1]), int(got[2]))
+                return
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
             self.rejected.append(str(result))

@@ -195,6 +195,7 @@ def load_run_config(path: str | Path) -> dict[str, Any]:
 
 
 Injector = Callable[[int], Sequence[can.Message]]
+Handler = Callable[[can.Message], None]
 
 
 def run_lockstep(
@@ -257,10 +258,12 @@ def run_lockstep(
         foreign = cfg.bus.open(fd=profile.fd) if injector is not None else None
         if foreign is not None:
             buses.append(foreign)
-        participants: list[tuple[can.BusABC, Callable[[can.Message], None]]] = [
-            (controller.bus, controller.handle),
-            (emulator.bus, emulator.handle),
-            (tap.bus, tap.handle),
+        # each participant's receive call and handler (bound once: the drain runs them about
+        # forty times a cycle)
+        participants: list[tuple[Callable[..., can.Message | None], Handler]] = [
+            (controller.bus.recv, controller.handle),
+            (emulator.bus.recv, emulator.handle),
+            (tap.bus.recv, tap.handle),
         ]
         dropper: FrameDropper | None = None
 
@@ -269,12 +272,13 @@ def run_lockstep(
             busy = True
             while busy:
                 busy = False
-                for bus, handle in participants:
-                    while (msg := bus.recv(timeout=0)) is not None:
+                for recv, handle in participants:
+                    msg = recv(0)
+                    while msg is not None:
                         busy = handled = True
-                        if dropper is not None and dropper.drops(msg):
-                            continue
-                        handle(msg)
+                        if dropper is None or not dropper.drops(msg):
+                            handle(msg)
+                        msg = recv(0)
             return handled
 
         # python-can's virtual bus delivers inside send(): one drain is the whole exchange. A
@@ -331,7 +335,7 @@ def run_lockstep(
         if killed_at is not None:
             # the controller process is gone: no SYNC, no commands. The drives' clocks go on
             # (idle_period stands in for their wall clock) until their watchdogs brake them.
-            participants[0] = (controller.bus, lambda msg: None)  # nobody reads its socket
+            participants[0] = (controller.bus.recv, lambda msg: None)  # nobody reads its socket
             for _ in range(controller.max_cycles - k):
                 emulator.idle_period()
                 drain()
