@@ -1,4 +1,5 @@
-"""Loop benchmark: controller and emulator compute per cycle, demo wall time.
+"""Loop benchmark: controller and emulator compute per cycle, one lock-step case's wall time,
+demo wall time.
 
 Run: ``make bench-loop`` (``python -m benchmarks.loop_bench``). Prints figures, asserts nothing.
 The controller's time is measured around its frame handlers in a lock-step run, minus the time
@@ -7,6 +8,11 @@ that is the bus's cost, not the controller's). The emulator's the same way: its 
 (six drives, watchdogs, brakes / ramps, feedback, heartbeats, the plant's period) plus its six
 command frames, split by the drives' state (all in operation enabled with the brakes released,
 or all braked: the enable handshake and the end after the safe stop).
+
+One lock-step case, as a sweep worker runs it: the 6 s demo trajectory at 1 kHz (fd-1M-8M,
+fafs), recording and figures off, set-up included, in a warm process (imports and numba's
+cache paid once per worker); on the in-process lock-step bus (``BusConfig("lockstep")``) and,
+for comparison, on python-can's virtual bus (the default). ``--case`` prints that figure only.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from hil.node.controller_node import ControllerNode
 from hil.protocol.cia402 import State
 from hil.protocol.codec import Decoded
 from hil.runs.demo import run_demo
-from hil.runs.lockstep import LoopConfig
+from hil.runs.lockstep import BusConfig, LoopConfig
 from plant_emulator.brake import LegMode
 from plant_emulator.node import EmulatorNode
 
@@ -315,6 +321,43 @@ def print_emulator() -> None:
     print("target: p50 <= 150 us per cycle, in both states")
 
 
+CASE_RUNS = 3
+CASE_TARGET_S = 3.0  # >= 2x real time for the 6 s trajectory
+
+
+def lockstep_case_s(interface: str, runs: int = CASE_RUNS) -> list[tuple[float, float]]:
+    """Wall and CPU time of ``runs`` lock-step runs of the default case on ``interface``, s
+    (the CPU time of this process: what the run costs when other jobs share the cores)."""
+    times = []
+    for _ in range(runs):
+        t0, c0 = time.perf_counter(), time.process_time()
+        lockstep.run_lockstep(LoopConfig(bus=BusConfig(interface)))
+        times.append((time.perf_counter() - t0, time.process_time() - c0))
+    return times
+
+
+def print_case() -> None:
+    cfg = LoopConfig()
+    print(
+        f"One lock-step case: {cfg.duration_s:g} s demo trajectory, {cfg.profile} (1 kHz), "
+        f"{cfg.controller}, recording and figures off, set-up included ({CASE_RUNS} runs, s)"
+    )
+    lockstep.run_lockstep(LoopConfig(duration_s=0.05))  # warm-up: numba's cache, imports
+    for interface, note in (
+        ("lockstep", "the in-process lock-step bus, as the sweep workers run it"),
+        ("virtual", "python-can's virtual bus, the default"),
+    ):
+        times = lockstep_case_s(interface)
+        wall = [w for w, _ in times]
+        cpu = [c for _, c in times]
+        print(
+            f"{interface:9} wall {' / '.join(f'{t:.2f}' for t in wall)}, "
+            f"cpu {' / '.join(f'{t:.2f}' for t in cpu)}; real-time factor (wall) "
+            f"{cfg.duration_s / max(wall):.1f}x-{cfg.duration_s / min(wall):.1f}x ({note})"
+        )
+    print(f"target: wall <= {CASE_TARGET_S:g} s (>= 2x real time) on the lock-step bus")
+
+
 def _row(profile: str, controller: str, us: np.ndarray) -> str:
     return (
         f"{profile:14} {controller:10} {us.mean():7.1f} {np.percentile(us, 50):7.1f} "
@@ -326,6 +369,9 @@ def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     if args == ["--emulator"]:  # the emulator's figures only (quick, while optimizing)
         print_emulator()
+        return
+    if args == ["--case"]:  # one lock-step case's wall time only
+        print_case()
         return
     head = f"{'profile':14} {'controller':10} {'mean':>7} {'p50':>7} {'p99':>7} {'max':>8}"
     cases = (
@@ -345,6 +391,7 @@ def main(argv: list[str] | None = None) -> None:
         print(_row(profile, controller, controller_cycle_us(profile, controller)))
     print("target: <= 100 us per cycle")
     print_emulator()
+    print_case()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         run_demo(LoopConfig(), Path(tmp))
