@@ -137,6 +137,7 @@ def test_a_blocking_recv_wakes_for_a_frame_from_another_thread(channel: str) -> 
 
 def test_a_closed_bus_refuses_and_leaves_the_channel(channel: str) -> None:
     a, b = _open(channel), _open(channel)
+    a.send(can.Message(arbitration_id=0x7))  # waiting in b's queue when b closes
     b.shutdown()
     with pytest.raises(can.CanOperationError, match="closed"):
         b.send(can.Message())

@@ -68,7 +68,7 @@ class LockstepBus(can.BusABC):
         self._open = True
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
         self._unfiltered = self._filters is None
-        with _channels_lock:
+        with _channels_lock, _send_lock:  # not while a send walks the receivers
             self._receivers = _channels.setdefault(channel, [])
             self._receivers.append(self)
 
@@ -146,7 +146,8 @@ class LockstepBus(can.BusABC):
         super().shutdown()
         if self._open:
             self._open = False
-            with _channels_lock:
+            with _channels_lock, _send_lock:
                 self._receivers.remove(self)
+                self._queue.clear()  # recv's fast path finds nothing: a closed bus refuses
                 if not self._receivers:
                     del _channels[self.channel_id]
