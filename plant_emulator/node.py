@@ -234,11 +234,9 @@ class EmulatorNode:
             self.rejections_other["stopped"] += 1
             return
         hot = self._cmd_hot.get(frame_id)
-        if hot is not None:
-            got = hot[1](msg)
-            if got is not None:
-                self._pending[hot[0]] = (float(got[0]), int(got[1]), int(got[2]))
-                return
+        if hot is not None and (got := hot[1](msg)) is not None:
+            self._pending[hot[0]] = (float(got[0]), int(got[1]), int(got[2]))
+            return
         result = self.decoder.decode(msg)
         if not isinstance(result, Decoded):
             self.rejected.append(str(result))
