@@ -122,9 +122,12 @@ def test_filters_skip_what_does_not_match_without_ending_the_drain(channel: str)
 def test_a_blocking_recv_wakes_for_a_frame_from_another_thread(channel: str) -> None:
     tx, rx = _open(channel), _open(channel)
     try:
-        sender = threading.Thread(
-            target=lambda: (time.sleep(0.05), tx.send(can.Message(arbitration_id=0x42)))
-        )
+
+        def later() -> None:
+            time.sleep(0.05)
+            tx.send(can.Message(arbitration_id=0x42))
+
+        sender = threading.Thread(target=later)
         sender.start()
         got = rx.recv(timeout=30.0)  # generous: only that it comes, not how fast
         sender.join()
