@@ -6,6 +6,7 @@ The committed log's round trip is in ``tests/test_replay.py``."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import can
@@ -138,7 +139,12 @@ def test_mf4_without_asammdf_is_one_line_exit_2(
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
+    # asammdf not installed: python-can found none, and hil.mf4_deferred cannot load it
+    from hil.mf4_deferred import _HideAsammdf
+
     monkeypatch.setattr(can.io.mf4, "asammdf", None)
+    monkeypatch.delitem(sys.modules, "asammdf", raising=False)
+    monkeypatch.setattr(sys, "meta_path", [_HideAsammdf(), *sys.meta_path])
     mf4 = tmp_path / "run.mf4"
     argv = (
         ["replay", str(LOG), "--export", str(mf4)]
