@@ -60,6 +60,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable
+from typing import Any
 
 import can
 import numpy as np
@@ -71,9 +72,9 @@ from hil.protocol.cia402 import EmcyCode, EmcyReason, ErrorRegister, State, stat
 from hil.protocol.codec import COMMAND, NMT, SYNC, SYNC_FD, UNIT, Decoded, Protocol
 from hil.protocol.layout import COUNTER_SIGNAL
 from hil.protocol.sync import first_cycle, unwrap
-from plant_emulator.brake import LegMode
 from plant_emulator.drive import DrivenPlant, FloatArray
-from plant_emulator.drive_state import RAMP_COMPLETE, RAMP_STATES, DriveStateMachine, Event
+from plant_emulator.drive_bank import DriveBank
+from plant_emulator.drive_state import Event
 
 NMT_START = 0x01
 """CANopen NMT command 'start remote node'."""
@@ -83,8 +84,6 @@ NMT_OPERATIONAL = 0x05
 """CANopen heartbeat state 'operational'."""
 NMT_STOPPED = 0x04
 """CANopen heartbeat state 'stopped'."""
-MODE_CST = 10
-"""CiA 402 mode 'cyclic synchronous torque/force'."""
 
 TruthHook = Callable[[int, float, np.ndarray, np.ndarray], None]
 FeedbackFilter = Callable[[int, FloatArray, FloatArray], tuple[FloatArray, FloatArray]]
@@ -98,8 +97,6 @@ _COMM_REGISTER = int(ErrorRegister.GENERIC | ErrorRegister.COMMUNICATION)
 _STATUSWORD = {(s, w): statusword(s, warning=w) for s in State for w in (False, True)}
 # the same by member name: a str key hashes in C, an Enum member's __hash__ is Python code
 _STATUSWORD_BY_NAME = {s.name: (_STATUSWORD[s, False], _STATUSWORD[s, True]) for s in State}
-# the two RAMP_STATES, which _physics tests by identity (no hashing)
-_QUICK_STOP, _FAULT_REACTION = State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE
 _COMMAND_ORDER = ("force_n", "controlword", "mode", COUNTER_SIGNAL)  # the commands' hot path
 
 
@@ -114,6 +111,12 @@ class EmulatorNode:
     ``auto_enable=True`` starts every drive in operation enabled (mode CST, brake released):
     the behaviour before the drives had a state machine, for masters without the enable
     handshake. The watchdogs are armed in that mode too.
+
+    ``defer_advance`` (the realtime loop): the plant's integration over a period runs after the
+    SYNC's feedback is out, when the loop calls :meth:`advance_pending` (or at the next period
+    at the latest), so that it does not hold the GIL while the controller of the same process
+    computes. The drives' CiA 402 side of each period is :class:`DriveBank`
+    (:mod:`plant_emulator.drive_bank`).
     """
 
     def __init__(
@@ -133,10 +136,7 @@ class EmulatorNode:
         defer_advance: bool = False,
     ) -> None:
         self.driven = driven
-        # realtime loop: the plant's integration over a period runs after the SYNC's feedback
-        # is out, when the loop calls advance_pending() (or at the next period at the latest),
-        # so that it does not hold the GIL while the controller of the same process computes
-        self.defer_advance = defer_advance
+        self.defer_advance = defer_advance  # (class doc)
         self.advance_due = False
         self.bus = bus
         self.protocol = protocol
@@ -148,50 +148,33 @@ class EmulatorNode:
         self.heartbeat_due = heartbeat_due  # (leg, cycle) -> send the heartbeat now
         self.feedback_filter = feedback_filter
         self.on_cycle = on_cycle
-        self.cycle = -1  # (unwrapped) cycle of the last SYNC handled
-        self.sim_time_s = 0.0
         self._sync_id = protocol.message(SYNC_FD if fd else SYNC).frame_id
         self._nmt_id = protocol.message(NMT).frame_id
+        self._cmd_ids, self._cmd_hot = _command_tables(protocol, self.decoder, fd, legs)
+        self._pending: dict[int, tuple[float, int, int]] = {}  # leg -> (force, cw, mode)
+        self.bank = _drive_bank(driven, len(legs), period_s, auto_enable=auto_enable)
+        self._drives = self.bank.drives
+        self._emcy_counter = [0] * len(legs)
+        self._init_period_state()
+        self._init_counts()
+        if not auto_enable:  # every brake engaged where its leg is
+            lengths = driven.plant.leg_lengths
+            for i in range(len(legs)):
+                driven.constraints.engage(i, float(lengths[i]))
+
+    def _init_period_state(self) -> None:
+        self.cycle = -1  # (unwrapped) cycle of the last SYNC handled
+        self.sim_time_s = 0.0
         self.started = False
         self.stopped = False
         self.killed = False
-        cmd_pattern = UNIT if fd else COMMAND
-        commands = [protocol.message(cmd_pattern.format(leg=leg)) for leg in legs]
-        self._cmd_ids = {layout.frame_id: leg for layout, leg in zip(commands, legs, strict=True)}
-        # a good command with the next alive counter, counted as decode() would (else decode())
-        self._cmd_hot = {
-            layout.frame_id: (leg, self.decoder.receiver(layout.name, _COMMAND_ORDER))
-            for layout, leg in zip(commands, legs, strict=True)
-            if layout.is_e2e
-        }
-        n = len(legs)
-        self._pending: dict[int, tuple[float, int, int]] = {}  # leg -> (force, cw, mode)
-        self._applied = np.zeros(n)
-        self._force_cmd = np.zeros(n)
-        dp = driven.drives.params
-        self._release_periods = brake_release_periods(dp.brake_release_s, period_s)
-        self._command_timeout = dp.command_timeout_periods
-        self._sync_timeout = dp.sync_timeout_periods
-        self._abort_quick_stop = dp.abort_connection == "quick_stop"
-        self._stroke = (driven.plant.params.stroke_min_m, driven.plant.params.stroke_max_m)
-        start = State.OPERATION_ENABLED if auto_enable else State.NOT_READY_TO_SWITCH_ON
-        self._drives = [DriveStateMachine(start) for _ in legs]
-        self._mode = [MODE_CST if auto_enable else 0] * n
-        self._enabled = [auto_enable] * n  # in operation enabled at the last period
-        self._release_left = [0] * n
-        self._ramp_ran = [False] * n  # the last period ran (or skipped) the stopping ramp
-        self._missed = [0] * n  # consecutive SYNCs without a command
-        self._warning = [False] * n
         self._missed_syncs = 0  # consecutive periods without SYNC
-        self._emcy_counter = [0] * n
         self._next_period: int | None = None  # period the plant is at (unwrapped)
         self._now = 0  # period being processed (or the last one processed)
         self._synced = False
         self._fresh = True
-        if not auto_enable:
-            lengths = driven.plant.leg_lengths
-            for i in range(n):
-                driven.constraints.engage(i, float(lengths[i]))
+
+    def _init_counts(self) -> None:
         self.missing_commands: Counter[int] = Counter()
         self.rejected: BoundedLog[str] = BoundedLog()  # details; ``rejected.total`` counts
         self.rejections_other: Counter[str] = Counter()
@@ -273,8 +256,8 @@ class EmulatorNode:
                     d.state = State.SWITCH_ON_DISABLED  # disabled by the NMT stop
                 self.driven.constraints.release(i)  # a ramp in progress ends: brake now
                 self.driven.constraints.engage(i, float(lengths[i]))
-            self._force_cmd[:] = 0.0
-            self.driven.command(self._force_cmd)
+            self.bank.force_cmd[:] = 0.0
+            self.driven.command(self.bank.force_cmd)
             self._heartbeats(NMT_STOPPED, self.sim_time_s)
 
     def _on_sync(self, counter: int) -> None:
@@ -329,21 +312,21 @@ class EmulatorNode:
         sync = cycle is not None
         if sync and self.on_cycle is not None:
             self.on_cycle(cycle, self)  # type: ignore[arg-type]
-        drives = self._drives
+        bank = self.bank
         constraints = self.driven.constraints
-        for i, d in enumerate(drives):  # stopping ramps that ended during the last period
-            if (
-                self._ramp_ran[i]
-                and d.state in RAMP_STATES
-                and constraints.mode(i) is LegMode.BRAKED
-            ):
-                d.event(RAMP_COMPLETE[d.state])
+        bank.complete_ramps(constraints)  # stopping ramps that ended during the last period
         if sync:
             self._missed_syncs = 0
-            self._commands()
+            bank.commands(
+                self.legs,
+                self._pending,
+                synced=self._synced,
+                missing=self.missing_commands,
+                emcy=self._emcy,
+            )
         else:
             self._missed_syncs += 1
-            self._warning = [False] * len(drives)
+            bank.no_sync()
         # read-only views of the plant's leg state, valid until the advance below
         lengths, rates = self.driven.plant.leg_state()
         if self._fresh:  # the brakes engaged at construction grip where the legs are now
@@ -351,8 +334,9 @@ class EmulatorNode:
             braked = np.array(constraints.braked(), dtype=bool)
             constraints.lock_length_m[braked] = lengths[braked]
         lengths_m = lengths.tolist()  # Python floats: the per-leg code below indexes them
-        self._watchdogs(sync, lengths_m)
-        self._physics(lengths_m, rates.tolist())
+        bank.watchdogs(sync, self._missed_syncs, lengths_m, self._emcy)
+        bank.physics(lengths_m, rates.tolist(), constraints)
+        self.driven.hold(bank.force_cmd)
         if sync:
             self._feedback(cycle, lengths, rates)  # type: ignore[arg-type]
         if self.heartbeat_due is not None:
@@ -382,81 +366,6 @@ class EmulatorNode:
         """Every leg's command for the next SYNC has arrived."""
         return len(self._pending) == len(self.legs)
 
-    def _commands(self) -> None:
-        pending = self._pending
-        for i, leg in enumerate(self.legs):
-            d = self._drives[i]
-            cmd = pending.get(leg)
-            if cmd is None:
-                self._warning[i] = self._synced
-                if self._synced:
-                    self.missing_commands[leg] += 1
-                    self._missed[i] += 1
-                continue
-            self._warning[i] = False
-            self._missed[i] = 0
-            force, controlword, mode = cmd
-            self._applied[i] = force
-            self._mode[i] = mode
-            was = d.state
-            d.controlword(controlword)
-            if was is State.FAULT and d.state is State.SWITCH_ON_DISABLED:
-                self._emcy(i, EmcyCode.NO_ERROR, 0, EmcyReason.NONE)  # error reset
-        pending.clear()
-
-    def _watchdogs(self, sync: bool, lengths: list[float]) -> None:
-        lo, hi = self._stroke
-        for i, d in enumerate(self._drives):
-            if d.state is not State.OPERATION_ENABLED:
-                continue
-            if sync and self._missed[i] >= self._command_timeout:
-                d.event(Event.ABORT_QUICK_STOP if self._abort_quick_stop else Event.FAULT)
-                self._emcy(i, EmcyCode.RPDO_TIMEOUT, _COMM_REGISTER, EmcyReason.COMMAND_TIMEOUT)
-            elif self._missed_syncs >= self._sync_timeout:
-                d.event(Event.FAULT)
-                self._emcy(i, EmcyCode.COMMUNICATION, _COMM_REGISTER, EmcyReason.SYNC_TIMEOUT)
-            elif not lo <= lengths[i] <= hi:
-                d.event(Event.FAULT)
-                self._emcy(
-                    i,
-                    EmcyCode.REFERENCE_LIMIT,
-                    int(ErrorRegister.GENERIC | ErrorRegister.PROFILE),
-                    EmcyReason.STROKE_LIMIT,
-                )
-
-    def _physics(self, lengths: list[float], rates: list[float]) -> None:
-        """Force command and brake / ramp of each leg for the state it is in."""
-        constraints = self.driven.constraints
-        force = self._force_cmd
-        enabled, release_left, ramp_ran = self._enabled, self._release_left, self._ramp_ran
-        for i, d in enumerate(self._drives):
-            state = d.state
-            if state is State.OPERATION_ENABLED:
-                if not enabled[i]:
-                    enabled[i] = True
-                    release_left[i] = self._release_periods
-                if self._mode[i] == MODE_CST:
-                    force[i] = self._applied[i]
-                    if release_left[i] > 0:
-                        release_left[i] -= 1
-                        constraints.engage(i, lengths[i])
-                    elif constraints.active and constraints.mode(i) is not LegMode.FREE:
-                        constraints.release(i)
-                else:  # not a force mode: no force, brake on, released again only after CST
-                    force[i] = 0.0
-                    release_left[i] = self._release_periods
-                    constraints.engage(i, lengths[i])
-                continue
-            enabled[i] = False
-            force[i] = 0.0
-            ramp = state is _QUICK_STOP or state is _FAULT_REACTION
-            ramp_ran[i] = ramp  # reported for one SYNC at least, then completed
-            if ramp:
-                constraints.start_ramp(i, rates[i])  # no-op if braked or ramping
-            else:
-                constraints.engage(i, lengths[i])
-        self.driven.hold(force)
-
     def _feedback(self, cycle: int, lengths: FloatArray, rates: FloatArray) -> None:
         plant = self.driven.plant
         if self.on_truth is not None:
@@ -470,7 +379,7 @@ class EmulatorNode:
             self.protocol.encode_feedback,
             self.fd,
             self._drives,
-            self._warning,
+            self.bank.warning,
         )
         for i, leg in enumerate(self.legs):
             try:
@@ -507,7 +416,7 @@ class EmulatorNode:
             leg,
             error_code=int(code),
             error_register=register,
-            drive_status=statusword(self._drives[i].state, warning=self._warning[i]),
+            drive_status=statusword(self._drives[i].state, warning=self.bank.warning[i]),
             reason=int(reason),
             cycle=period,
             counter=self._emcy_counter[i],
@@ -515,3 +424,34 @@ class EmulatorNode:
         self._emcy_counter[i] = (self._emcy_counter[i] + 1) % 16
         self.emcy_sent.append((period, leg, int(code)))
         self._send(msg, period * self.period_s)
+
+
+def _drive_bank(driven: DrivenPlant, n: int, period_s: float, *, auto_enable: bool) -> DriveBank:
+    """The drives' CiA 402 side, with the drive parameters and the stroke of ``driven``."""
+    dp = driven.drives.params
+    return DriveBank(
+        n,
+        auto_enable=auto_enable,
+        release_periods=brake_release_periods(dp.brake_release_s, period_s),
+        command_timeout=dp.command_timeout_periods,
+        sync_timeout=dp.sync_timeout_periods,
+        abort_quick_stop=dp.abort_connection == "quick_stop",
+        stroke=(driven.plant.params.stroke_min_m, driven.plant.params.stroke_max_m),
+    )
+
+
+def _command_tables(
+    protocol: Protocol, decoder: Any, fd: bool, legs: tuple[int, ...]
+) -> tuple[dict[int, int], dict[int, tuple[int, Any]]]:
+    """The legs' command identifiers (-> leg), and for E2E ones the codec's compiled receiver
+    (a good command with the next alive counter, counted as ``decode()`` would; any other
+    frame goes through ``decode()``)."""
+    pattern = UNIT if fd else COMMAND
+    commands = [protocol.message(pattern.format(leg=leg)) for leg in legs]
+    ids = {layout.frame_id: leg for layout, leg in zip(commands, legs, strict=True)}
+    hot = {
+        layout.frame_id: (leg, decoder.receiver(layout.name, _COMMAND_ORDER))
+        for layout, leg in zip(commands, legs, strict=True)
+        if layout.is_e2e
+    }
+    return ids, hot

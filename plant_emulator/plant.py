@@ -69,18 +69,7 @@ class Plant:
         twist: ArrayLike | None = None,
         backend: Backend = "compiled",
     ) -> None:
-        if backend not in ("compiled", "numpy"):
-            raise ParameterError(
-                f"parameter 'backend': value {backend!r} is not one of ['compiled', 'numpy']"
-            )
-        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
-            raise ParameterError(
-                f"parameter 'substeps': value {substeps!r} must be an integer >= 1"
-            )
-        if integrator not in INTEGRATORS:
-            raise ParameterError(
-                f"parameter 'integrator': value {integrator!r} is not one of {list(INTEGRATORS)}"
-            )
+        _check_options(substeps, integrator, backend)
         self.params = params
         self.dynamics = Dynamics(params)
         self.kinematics = Kinematics(params.base_joints_m, params.top_joints_m)
@@ -281,3 +270,17 @@ class Plant:
         """Semi-implicit Euler: velocity first, then position with the new velocity."""
         twist = twist + h * self.dynamics.acceleration(pose, twist, f)
         return pose + h * pose_rate_from_twist(pose, twist), twist
+
+
+def _check_options(substeps: object, integrator: object, backend: object) -> None:
+    """:class:`Plant`'s options, each refused with its name, value and what it must be."""
+    if backend not in ("compiled", "numpy"):
+        raise ParameterError(
+            f"parameter 'backend': value {backend!r} is not one of ['compiled', 'numpy']"
+        )
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise ParameterError(f"parameter 'substeps': value {substeps!r} must be an integer >= 1")
+    if integrator not in INTEGRATORS:
+        raise ParameterError(
+            f"parameter 'integrator': value {integrator!r} is not one of {list(INTEGRATORS)}"
+        )
