@@ -5,7 +5,13 @@ Channels (all JSON-encoded with a JSON schema, so Foxglove's Plot panel reads th
 * ``/can/<bus>/frames``: every raw frame seen on a bus: timestamp, id, flags, data (hex);
 * ``/can/<bus>/<MESSAGE>``: the decoded physical signals of each DBC message;
 * ``/emulator/truth``: the emulator's ground-truth pose and twist (the plant's state);
-* anything else a caller registers with :meth:`McapRecorder.channel`.
+* with a scene attached (:mod:`hil.logs.foxglove_scene`), ``/tf`` and ``/scene``: the platform
+  for Foxglove's 3D panel, protobuf-encoded with Foxglove's schemas;
+* anything else a caller registers with :meth:`McapRecorder.channel` (JSON) or
+  :meth:`McapRecorder.binary_channel` (any encoding).
+
+With ``live`` (:class:`hil.logs.foxglove_live.FoxgloveLive`) every channel is also served, as it
+is written, over Foxglove's WebSocket protocol.
 
 Metadata records hold the run configuration, the DBC text and the project version. Chunks are
 small (``chunk_size``), so a crash loses at most the last chunk; :meth:`close` is idempotent.
@@ -94,6 +100,7 @@ class McapRecorder:
         metadata: Mapping[str, str] | None = None,
         dbc_text: str | None = None,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
+        live: Any = None,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -112,6 +119,8 @@ class McapRecorder:
         self.frames_recorded: dict[str, int] = {}
         self.messages_recorded = 0
         self._closed = False
+        self.scene: Any = None  # a hil.logs.foxglove_scene.FoxgloveScene, once attached
+        self.live: Any = live  # a hil.logs.foxglove_live.FoxgloveLive, or None
         self._writer.add_metadata("stewart-hil", {"version": __version__})
         if metadata:
             self._writer.add_metadata("run", {k: str(v) for k, v in metadata.items()})
@@ -123,28 +132,46 @@ class McapRecorder:
         """Register (once) a JSON channel with its JSON schema; returns its id."""
         cid = self._channels.get(topic)
         if cid is None:
-            sid = self._writer.register_schema(
-                name=str(schema.get("title", topic)),
-                encoding="jsonschema",
-                data=json.dumps(schema).encode(),
+            name = str(schema.get("title", topic))
+            cid = self.binary_channel(
+                topic, name, "jsonschema", json.dumps(schema).encode(), "json"
             )
-            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        return cid
+
+    def binary_channel(
+        self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes, encoding: str
+    ) -> int:
+        """Register (once) a channel of any encoding (``protobuf``, ...) with its schema."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._writer.register_schema(
+                name=schema_name, encoding=schema_encoding, data=schema_data
+            )
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding=encoding, schema_id=sid
+            )
             self._channels[topic] = cid
             self._sequence[cid] = 0
             self._log_time_ns[cid] = 0
+            if self.live is not None:
+                self.live.channel(cid, topic, schema_name, schema_encoding, schema_data, encoding)
         return cid
 
     def write(self, channel_id: int, log_time_s: float, record: Mapping[str, Any]) -> None:
         """One record on a channel, logged at ``log_time_s`` (or at the channel's last log
         time, if that is later: log times never go backwards within a channel)."""
-        ns = max(round(log_time_s * 1e9), self._log_time_ns[channel_id])
+        self.write_bytes(channel_id, round(log_time_s * 1e9), json.dumps(record).encode())
+
+    def write_bytes(self, channel_id: int, log_time_ns: int, data: bytes) -> None:
+        """One encoded message on a channel (log times never go backwards, as :meth:`write`)."""
+        ns = max(log_time_ns, self._log_time_ns[channel_id])
         self._log_time_ns[channel_id] = ns
         seq = self._sequence[channel_id]
         self._sequence[channel_id] = seq + 1
-        self._writer.add_message(
-            channel_id, log_time=ns, data=json.dumps(record).encode(), publish_time=ns, sequence=seq
-        )
+        self._writer.add_message(channel_id, log_time=ns, data=data, publish_time=ns, sequence=seq)
         self.messages_recorded += 1
+        if self.live is not None:
+            self.live.log(channel_id, data, ns)
 
     # --- convenience -------------------------------------------------------------------------
     def record_frame(
@@ -174,6 +201,8 @@ class McapRecorder:
         if cid is None:
             cid = self.channel(topic, _schema_for(topic, units or {k: "" for k in signals}))
         self.write(cid, log_time_s, {"log_time_s": log_time_s, **signals})
+        if self.scene is not None:
+            self.scene.on_signals(topic, signals)
 
     # --- lifecycle ---------------------------------------------------------------------------
     def close(self) -> None:
@@ -209,6 +238,8 @@ def record_truth(recorder: Any, t_s: float, pose: Any) -> None:
     recorder.record_signals(
         "/emulator/truth", t_s, dict(zip(TRUTH_UNITS, pose.tolist(), strict=True)), TRUTH_UNITS
     )
+    if recorder.scene is not None:
+        recorder.scene.on_truth(t_s, pose)
 
 
 class FrameRecorder:

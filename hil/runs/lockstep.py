@@ -49,6 +49,7 @@ from hil.controllers.base import (
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import ConfigError, HilError, RunError
+from hil.logs.foxglove_scene import FoxgloveScene, TrajectoryPose
 from hil.logs.record import McapRecorder, record_truth
 from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
 from hil.node.controller_node import ControllerNode, CycleHook
@@ -651,11 +652,18 @@ def run_lockstep(
     *,
     progress: Callable[[int], None] | None = None,
     injector: Injector | None = None,
+    live: Any = None,
 ) -> RunResult:
     """Run the closed loop in lock-step for ``cfg.duration_s``; returns the log and the frames.
 
     ``injector(cycle)`` (tests, fault injection) returns frames that a foreign node sends on
-    the bus right after SYNC ``cycle``, from a bus of its own.
+    the bus right after SYNC ``cycle``, from a bus of its own. ``live``: a
+    :class:`hil.logs.foxglove_live.FoxgloveLive` that serves the recording's channels as they
+    are written (needs ``cfg.record_path``).
+
+    The recording carries the platform for Foxglove's 3D panel (:mod:`hil.logs.foxglove_scene`):
+    sampled from the truth it records (the plant's pose at each SYNC, the run log's source too),
+    the drive states of the feedback frames, and the desired pose at the controller's step.
     """
     setup = prepare(cfg)
     profile, protocol, params = setup.profile, setup.protocol, setup.params
@@ -679,7 +687,15 @@ def run_lockstep(
             cfg.record_path,
             metadata=run_metadata(cfg, profile, params.source, dbc_text, mode="lock-step"),
             dbc_text=dbc_text,
+            live=live,
         )
+        desired = TrajectoryPose(setup.workspace, setup.desired.times)
+        FoxgloveScene(plant.params, desired=desired).attach(recorder)
+
+        def on_command(cycle: int, step: int, leg: int, f: float, unit: LegUnit) -> None:
+            logger.on_command(cycle, step, leg, f, unit)
+            desired.step = step
+
     buses: list[can.BusABC] = []
     try:
         controller = make_controller(setup, cfg, on_command=on_command)
