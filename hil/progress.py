@@ -54,7 +54,7 @@ class Progress:
         quiet: bool = False,
         tty: bool | None = None,
         out: IO[str] | None = None,
-        interval_s: float = PLAIN_INTERVAL_S,
+        interval_s: float | None = None,
         clock: Any = time.monotonic,
     ) -> None:
         self.total = total
@@ -65,7 +65,8 @@ class Progress:
         self._clock = clock
         self._start = clock()
         self._last_line = self._start
-        self._interval_s = interval_s
+        # None: the module's PLAIN_INTERVAL_S, read now (a test may set it)
+        self._interval_s = PLAIN_INTERVAL_S if interval_s is None else interval_s
         self._out = out
         self._bar: Any = None
         if quiet:
@@ -102,6 +103,17 @@ class Progress:
                 f"ETA {eta_text}"
             )
         return f"{self.desc}: {self.done} {self.unit}s, {rate:.1f} {self.unit}s/s"
+
+    def summary(self, now: float | None = None) -> str:
+        """The summary table of the work done (markdown, as the reports print their tables):
+        what, how many, wall time, rate."""
+        elapsed = (self._clock() if now is None else now) - self._start
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        return (
+            "| work | done | wall time | rate |\n|---|---|---|---|\n"
+            f"| {self.desc} | {self.done} {self.unit}s | {elapsed:.1f} s | "
+            f"{rate:.1f} {self.unit}s/s |"
+        )
 
     def close(self) -> None:
         if self._bar is not None:

@@ -22,7 +22,7 @@ from hil.cli.common import (
     _profile,
     _realtime_options,
 )
-from hil.errors import RunError
+from hil.errors import ConfigError, RunError
 
 
 def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -50,22 +50,69 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     _add_loop_arguments(parser)
     _add_arm_argument(parser)
+    _add_foxglove_argument(parser)
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress and no summary table: only the report"
+    )
+
+
+def _add_foxglove_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        default=None,
+        help="serve the log's channels live over Foxglove's WebSocket protocol (loopback "
+        "unless HOST is given; e.g. 8765: open ws://127.0.0.1:8765 in Foxglove)",
+    )
+
+
+def _foxglove_endpoint(args: argparse.Namespace) -> tuple[str, int] | None:
+    """``--foxglove`` checked before anything is created (None without the option)."""
+    if args.foxglove is None:
+        return None
+    from hil.logs.foxglove_live import parse_endpoint
+
+    if getattr(args, "realtime", False):
+        raise ConfigError(
+            "--foxglove with --realtime: the live view serves lock-step runs for now; drop "
+            "--realtime (or open the recorded run.mcap in Foxglove afterwards)"
+        )
+    return parse_endpoint(args.foxglove)
+
+
+def _open_live(endpoint: tuple[str, int] | None) -> object:
+    """The ``--foxglove`` server (a port in use is a usage error naming it)."""
+    if endpoint is None:
+        return None
+    from hil.logs.foxglove_live import FoxgloveLive
+
+    live = FoxgloveLive(*endpoint)
+    print(f"serving Foxglove's WebSocket protocol on {live.url}", flush=True)
+    return live
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     from hil.runs.demo import run_demo
 
+    endpoint = _foxglove_endpoint(args)
     out_dir = _check_output_dir(args.out)
     options = _realtime_options(args)
     cfg = _loop_config(args)
     _check_bus(args, fd=_profile(args).fd)
-    out = run_demo(
-        cfg,  # type: ignore[arg-type]
-        out_dir,
-        plots=not args.no_plots,
-        realtime=options if args.realtime else None,  # type: ignore[arg-type]
-        emulator=args.emulator,
-    )
+    live = _open_live(endpoint)
+    try:
+        out = run_demo(
+            cfg,  # type: ignore[arg-type]
+            out_dir,
+            plots=not args.no_plots,
+            realtime=options if args.realtime else None,  # type: ignore[arg-type]
+            emulator=args.emulator,
+            live=live,
+            quiet=args.quiet,
+        )
+    finally:
+        if live is not None:
+            live.close()  # type: ignore[attr-defined]
     if not out["outcome"].ok:
         written = f" (written: results.json with the trip, the log, {len(out['figures'])} figures)"
         return _failed(args, out["outcome"], written)

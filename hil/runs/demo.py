@@ -9,6 +9,7 @@ from typing import Any
 
 from hil.analysis.metrics import PAPER_TABLE2, comparison_markdown, within_factor
 from hil.analysis.plots import write_figures, write_latency_histogram
+from hil.progress import Progress
 from hil.protocol.profiles import Profile
 from hil.runs.lockstep import (
     LoopConfig,
@@ -31,15 +32,15 @@ def write_results(path: Path, tables: dict[str, dict[str, float]]) -> None:
     path.write_text(json.dumps(tables, indent=2, sort_keys=False) + "\n", encoding="utf-8")
 
 
-def _validate(cfg: LoopConfig) -> Profile:
+def _validate(cfg: LoopConfig) -> tuple[Profile, int]:
     """Build what the run builds, without a bus: the configuration (prepare), the controller
     and its settings, the plant, the fault plan; each refuses a bad value by name. Returns
-    the run's profile."""
+    the run's profile and the most SYNC cycles it runs (handshake, trajectory, stop)."""
     setup = prepare(cfg)
-    make_controller(setup, cfg)
+    controller = make_controller(setup, cfg)
     make_fault_plan(setup, cfg)
     make_driven_plant(setup, cfg)
-    return setup.profile
+    return setup.profile, controller.max_cycles
 
 
 def run_demo(
@@ -49,6 +50,8 @@ def run_demo(
     plots: bool = True,
     realtime: RealtimeOptions | None = None,
     emulator: str = "thread",
+    live: Any = None,
+    quiet: bool = False,
 ) -> dict[str, Any]:
     """Run, then write results.json, the MCAP log, the figures and a summary; returns them,
     with the run's :class:`~hil.runs.outcome.Outcome` (``"outcome"``).
@@ -60,14 +63,22 @@ def run_demo(
 
     ``realtime``: run in wall-clock time (:func:`hil.runs.realtime_run.run_realtime`, the emulator
     in a ``"thread"`` or a child ``"process"``) instead of lock-step; stats.json then holds the
-    realtime statistics and ``latency.png`` the cycle latency histograms."""
-    profile = _validate(cfg)  # every input, before any output is created
+    realtime statistics and ``latency.png`` the cycle latency histograms.
+
+    ``live`` (lock-step): a :class:`hil.logs.foxglove_live.FoxgloveLive` serving the log's
+    channels as they are written. Progress (:mod:`hil.progress`): the SYNC cycles of a lock-step
+    run against their bound, and a summary table at the end; ``quiet``: neither."""
+    profile, max_cycles = _validate(cfg)  # every input, before any output is created
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.record_path is None:
         cfg.record_path = out_dir / "run.mcap"
     t0 = time.perf_counter()
+    bar = Progress(max_cycles, "demo", "cycle", quiet=quiet or realtime is not None)
     if realtime is None:
-        result: RunResult | RealtimeResult = run_lockstep(cfg)
+        with bar:
+            result: RunResult | RealtimeResult = run_lockstep(
+                cfg, progress=lambda k: bar.update(), live=live
+            )
     else:
         result = run_realtime(cfg, realtime, emulator=emulator)
     wall_run = time.perf_counter() - t0
@@ -134,6 +145,8 @@ def run_demo(
         f"wrote {out_dir}/results.json, table2.md, stats.json, {cfg.record_path.name}, "
         f"{len(figures)} figures; run {wall_run:.1f} s, total {stats['wall_total_s']:.1f} s"
     )
+    if not quiet and realtime is None:
+        print(bar.summary())
     return {
         "table": table,
         "stats": stats,

@@ -1,0 +1,215 @@
+"""``hil demo --foxglove``: the run served live over Foxglove's WebSocket protocol.
+
+The client here is written from RFC 6455 and the protocol's spec (``foxglove.websocket.v1`` and
+its successor ``foxglove.sdk.v1``, which foxglove-sdk 0.30 speaks:
+advertise, subscribe, binary message data ``0x01 | subscription u32 | log time u64 |
+payload``), not the SDK's: it connects on loopback while the demo runs, subscribes to the raw
+frames and the transforms as they are advertised, and decodes what it receives.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from hil.cli import main
+from hil.errors import ConfigError
+from hil.logs.foxglove_live import parse_endpoint
+
+SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
+"""What the client offers, as Foxglove's app does: foxglove-sdk 0.30's server speaks
+``foxglove.sdk.v1``, the successor of ``foxglove.websocket.v1`` with the same framing."""
+WANTED = ("/tf", "/can/virtual/frames")
+
+
+class Client:
+    """A minimal WebSocket client (text frames out, masked; any frame in)."""
+
+    def __init__(self, port: int, give_up_s: float = 60.0) -> None:
+        deadline = time.monotonic() + give_up_s
+        while True:
+            try:
+                self.sock = socket.create_connection(("127.0.0.1", port), timeout=give_up_s)
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.01)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {', '.join(SUBPROTOCOLS)}"
+                "\r\n\r\n"
+            ).encode()
+        )
+        head = b""
+        while b"\r\n\r\n" not in head:
+            head += self.sock.recv(1)
+        lines = head.decode().split("\r\n")
+        assert lines[0].split()[1] == "101", lines[0]
+        headers = {
+            k.lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:] if ln)
+        }
+        accept = base64.b64encode(
+            hashlib.sha1((key + "258EAFA5-E914-47DA-95CA-C5AB0DC85B11").encode()).digest()
+        ).decode()
+        assert headers["sec-websocket-accept"] == accept
+        assert headers["sec-websocket-protocol"] in SUBPROTOCOLS
+
+    def _exact(self, n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            chunk = self.sock.recv(n - len(data))
+            if not chunk:
+                raise ConnectionError("closed")
+            data += chunk
+        return data
+
+    def send_text(self, text: str) -> None:
+        payload = text.encode()
+        mask = os.urandom(4)
+        n = len(payload)
+        head = bytes([0x81]) + (
+            bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n)
+        )
+        masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+        self.sock.sendall(head + mask + masked)
+
+    def receive(self) -> tuple[int, bytes]:
+        """One message: (opcode, payload); fragments joined, pings answered."""
+        opcode, data = 0, b""
+        while True:
+            b0, b1 = self._exact(2)
+            n = b1 & 0x7F
+            if n == 126:
+                n = struct.unpack(">H", self._exact(2))[0]
+            elif n == 127:
+                n = struct.unpack(">Q", self._exact(8))[0]
+            mask = self._exact(4) if b1 & 0x80 else b""
+            payload = self._exact(n)
+            if mask:
+                payload = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+            op = b0 & 0x0F
+            if op == 9:  # ping: pong, masked
+                key = os.urandom(4)
+                body = bytes(b ^ key[i % 4] for i, b in enumerate(payload))
+                self.sock.sendall(bytes([0x8A, 0x80 | len(payload)]) + key + body)
+                continue
+            if op:
+                opcode = op
+            data += payload
+            if b0 & 0x80:
+                return opcode, data
+
+
+def _listen(port: int, got: dict[str, Any]) -> None:
+    client = Client(port)
+    subscriptions: dict[int, dict[str, Any]] = {}
+    try:
+        while True:
+            opcode, data = client.receive()
+            if opcode == 8:  # close
+                return
+            if opcode == 1:
+                msg = json.loads(data)
+                got.setdefault("ops", []).append(msg["op"])
+                if msg["op"] == "status" and "unknown channel" in msg.get("message", "").lower():
+                    # the server advertises a channel a moment before it accepts subscriptions
+                    # to it (foxglove-sdk 0.30); subscribe again, a few times at most
+                    cid = int(msg["message"].rsplit(":", 1)[1])
+                    subs = [{"id": k, "channelId": cid}
+                            for k, ch in subscriptions.items() if ch["id"] == cid]  # fmt: skip
+                    retries = got["retries"] = got.get("retries", 0) + 1
+                    if subs and retries < 100:
+                        time.sleep(0.01)
+                        client.send_text(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                if msg["op"] == "advertise":
+                    subs = []
+                    for ch in msg["channels"]:
+                        if ch["topic"] in WANTED:
+                            sub = len(subscriptions) + 1
+                            subscriptions[sub] = ch
+                            subs.append({"id": sub, "channelId": ch["id"]})
+                    if subs:
+                        client.send_text(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            elif opcode == 2 and data[0] == 0x01:
+                sub, log_time = struct.unpack_from("<IQ", data, 1)
+                ch = subscriptions[sub]
+                got.setdefault(ch["topic"], []).append((log_time, data[13:], ch))
+    except (ConnectionError, OSError):
+        return
+    finally:
+        client.sock.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_demo_serves_frames_and_transforms_live(tmp_path: Path) -> None:
+    port = _free_port()
+    got: dict[str, Any] = {}
+    listener = threading.Thread(target=_listen, args=(port, got), daemon=True)
+    listener.start()
+    status = main(["demo", "--out", str(tmp_path), "--duration-s", "0.3", "--no-plots",
+                   "--quiet", "--foxglove", f"127.0.0.1:{port}"])  # fmt: skip
+    assert status == 0
+    listener.join(timeout=30)
+    assert not listener.is_alive()  # the server closed when the run ended
+    assert got["ops"][0] == "serverInfo"
+    frames = got["/can/virtual/frames"]
+    assert len(frames) > 100
+    record = json.loads(frames[-1][1])
+    assert {"id", "data", "timestamp"} <= set(record)
+    transforms = got["/tf"]
+    ch = transforms[0][2]
+    assert (ch["encoding"], ch["schemaName"], ch["schemaEncoding"]) == (
+        "protobuf", "foxglove.FrameTransform", "protobuf"
+    )  # fmt: skip
+    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(ch["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for file in files.file:
+        pool.Add(file)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.FrameTransform"))
+    children = {cls.FromString(payload).child_frame_id for _, payload, _ in transforms}
+    assert {"base", "platform", "leg_1", "leg_6"} <= children
+    times = [t for t, _, _ in transforms]
+    assert times == sorted(times)
+
+
+def test_endpoint_defaults_to_loopback_and_refuses_a_bad_port() -> None:
+    assert parse_endpoint("8765") == ("127.0.0.1", 8765)
+    assert parse_endpoint("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    assert parse_endpoint("[::1]:9000") == ("::1", 9000)
+    for bad in ("http", "70000", "host:", "-1"):
+        with pytest.raises(ConfigError, match="expected \\[HOST:\\]PORT"):
+            parse_endpoint(bad)
+
+
+def test_a_port_in_use_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        status = main(["demo", "--out", str(tmp_path / "o"), "--duration-s", "0.2",
+                       "--foxglove", f"127.0.0.1:{port}"])  # fmt: skip
+    assert status == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--foxglove 127.0.0.1:{port}: cannot serve there" in err[0], err
