@@ -59,3 +59,52 @@ def test_terminal_bar_is_tqdm_on_stderr_and_cleared(capsys) -> None:  # type: ig
     # leave=False: the bar's last line is overwritten with blanks, nothing stays on the terminal
     assert captured.err.endswith("\r")
     assert captured.err.rstrip("\r").rsplit("\r", 1)[-1].strip() == ""
+
+
+def _demo(tmp_path, capsys, monkeypatch, *extra: str) -> str:  # type: ignore[no-untyped-def]
+    import hil.progress
+    from hil.cli import main
+
+    # every update is past the interval: what a long run prints, whatever the machine's speed
+    monkeypatch.setattr(hil.progress, "PLAIN_INTERVAL_S", 0.0)
+    status = main(["demo", "--out", str(tmp_path), "--duration-s", "0.05", "--no-plots", *extra])
+    assert status == 0
+    return capsys.readouterr().out
+
+
+def test_demo_prints_plain_lines_off_a_terminal_and_a_summary(tmp_path, capsys, monkeypatch):  # type: ignore[no-untyped-def]
+    out = _demo(tmp_path, capsys, monkeypatch)
+    lines = [ln for ln in out.splitlines() if ln.startswith("demo: ")]
+    sync_cycles = int(out.split(" SYNC cycles")[0].rsplit("\n", 1)[-1])
+    assert len(lines) == sync_cycles  # one per SYNC cycle at interval 0
+    assert lines[0].startswith("demo: 1/") and "cycles/s, ETA" in lines[0]
+    assert f"| demo | {sync_cycles} cycles |" in out  # the summary table
+    assert "| work | done | wall time | rate |" in out
+
+
+def test_demo_quiet_prints_no_progress_and_no_summary(tmp_path, capsys, monkeypatch):  # type: ignore[no-untyped-def]
+    out = _demo(tmp_path, capsys, monkeypatch, "--quiet")
+    assert not [ln for ln in out.splitlines() if ln.startswith("demo: ")]
+    assert "| work |" not in out
+    assert "SYNC cycles" in out  # the report itself stays
+
+
+def test_replay_onto_bus_counts_frames(tmp_path, capsys, monkeypatch):  # type: ignore[no-untyped-def]
+    import hil.progress
+    from hil.cli import main
+
+    assert (
+        main(["demo", "--out", str(tmp_path), "--duration-s", "0.05", "--no-plots", "--quiet"]) == 0
+    )
+    monkeypatch.setattr(hil.progress, "PLAIN_INTERVAL_S", 0.0)
+    capsys.readouterr()
+    log = str(tmp_path / "run.mcap")
+    args = ["replay", log, "--onto-bus", "--channel", "progress-test", "--as-fast-as-possible"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    sent = int(out.split("sent ")[1].split()[0])
+    assert len([ln for ln in out.splitlines() if ln.startswith("replay: ")]) == sent
+    assert f"| replay | {sent} frames |" in out
+    assert main([*args, "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "replay: " not in out.replace(f"{log}:", "") and "| work |" not in out

@@ -17,6 +17,7 @@ from hil.cli.common import (
     _profile,
 )
 from hil.errors import ConfigError
+from hil.progress import Progress
 
 
 def _controller_key_value(text: str) -> tuple[str, str, object]:
@@ -57,6 +58,11 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         help="worker processes, >= 1 (default: CPUs)",
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress (bar, plain lines, the per-run lines) and no summary table",
+    )
     _add_loop_arguments(parser, controller=False)
     _add_arm_argument(parser)
     parser.add_argument(
@@ -89,21 +95,32 @@ def _run_compare(args: argparse.Namespace) -> int:
         configs.setdefault(name, {})[key] = value
     cfg = _loop_config(args)  # the controller and its settings: per run
     _check_bus(args, fd=_profile(args).fd)
-    result = run_compare(
-        cfg,  # type: ignore[arg-type]
-        out_dir,
-        controllers=controllers,
-        configs=configs,
-        beyond=args.beyond,
-        plots=not args.no_plots,
-        jobs=args.jobs if args.jobs is not None else default_jobs(),
-        progress=lambda line: print(f"  ran {line}", flush=True),
-        record=args.record,
-    )
+    # the nominal runs are known here; the beyond-paper campaign's count is not (no ETA then)
+    bar = Progress(None if args.beyond else len(controllers), "compare", "run", quiet=args.quiet)
+
+    def ran(line: str) -> None:
+        bar.update()
+        if not args.quiet:
+            print(f"  ran {line}", flush=True)
+
+    with bar:
+        result = run_compare(
+            cfg,  # type: ignore[arg-type]
+            out_dir,
+            controllers=controllers,
+            configs=configs,
+            beyond=args.beyond,
+            plots=not args.no_plots,
+            jobs=args.jobs if args.jobs is not None else default_jobs(),
+            progress=ran,
+            record=args.record,
+        )
     print((out_dir / "report.md").read_text(encoding="utf-8"))
     for key, outcome in result.beyond_failed.items():  # results of their condition
         print(f"beyond: {key}: {outcome}")
     print(f"wrote {len(result.files)} files to {args.out}; wall time {result.wall_s:.1f} s")
+    if not args.quiet:
+        print(bar.summary())
     failed = result.failed
     if failed:
         name, outcome = next(iter(failed.items()))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from hil.cli.common import (
     _positive_float,
 )
 from hil.errors import ConfigError, HilError, LogDamagedError
+from hil.progress import Progress
 from hil.protocol.codec import Protocol
 
 EXPORT_SUFFIXES = (".log", ".asc", ".blf", ".csv")
@@ -98,6 +100,9 @@ def _add_replay(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     onto.add_argument(
         "--only-messages", metavar="NAME,...", help="only these DBC messages (e.g. SYNC_FD)"
     )
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress and no summary table (--onto-bus)"
+    )
     onto.add_argument(
         "--arm",
         action="store_true",
@@ -124,10 +129,19 @@ def _replay_onto_bus(args: argparse.Namespace, frames: list[Any]) -> None:
     )
     fd = any(msg.is_fd for _, msg in chosen)
     speed = None if args.as_fast_as_possible else args.speed
-    with BusConfig(args.interface, args.channel).open(fd=fd) as bus:
-        sent = replay_onto_bus(chosen, bus, speed=speed)
+    bar = Progress(len(chosen), "replay", "frame", quiet=args.quiet)
+
+    def counted() -> Iterator[Any]:  # the bar moves as each frame is handed over to be sent
+        for item in chosen:
+            yield item
+            bar.update()
+
+    with BusConfig(args.interface, args.channel).open(fd=fd) as bus, bar:
+        sent = replay_onto_bus(counted(), bus, speed=speed)
     timing = "as fast as possible" if speed is None else f"at speed {speed:g}"
     print(f"sent {sent} of {len(frames)} frames onto {args.interface} {args.channel} {timing}")
+    if not args.quiet:
+        print(bar.summary())
 
 
 def _run_replay(args: argparse.Namespace) -> int:
