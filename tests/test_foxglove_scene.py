@@ -198,3 +198,27 @@ def test_quaternion_matches_the_kinematics_rotation() -> None:
         assert x * x + y * y + z * z + w * w == pytest.approx(1.0, abs=1e-15)
         q = type("Q", (), {"x": x, "y": y, "z": z, "w": w})
         assert np.abs(_matrix(q) - rotation(angles)).max() < 1e-14
+
+
+def test_the_shipped_layout_names_what_the_log_has(run: tuple[Path, RunResult]) -> None:
+    """Every topic and field the layout's panels plot is in a demo log; the 3D panel shows
+    the scene."""
+    path, _ = run
+    layout = json.loads(
+        (Path(__file__).parent.parent / "foxglove/stewart-hil-layout.json").read_text()
+    )
+    fields: dict[str, set[str]] = defaultdict(set)
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "json" and channel.topic not in fields:
+                fields[channel.topic] = set(json.loads(message.data))
+    kinds = set()
+    for panel, config in layout["configById"].items():
+        kinds.add(panel.split("!")[0])
+        for p in config.get("paths", []):
+            topic, _, field = p["value"].rpartition(".")
+            assert field in fields[topic], p["value"]
+    assert kinds == {"3D", "Plot", "StateTransitions"}
+    assert layout["configById"]["3D!platform"]["topics"]["/scene"]["visible"]
+    panels = json.dumps(layout["layout"])
+    assert all(panel in panels for panel in layout["configById"])

@@ -342,3 +342,37 @@ class TrajectoryPose:
         if self.step is None:
             return None
         return np.asarray(self.workspace.sample(float(self.times([self.step])[0]))[0])
+
+
+CONTROLLER_TOPIC = "/controller/legs"
+LEG_KEYS = ("dq", "eps", "c", "K_r_hat", "D_M_hat", "D_C_hat", "D_G_hat")
+"""The leg units' values recorded per cycle (those a unit has): the leg error ``dq_i`` (5),
+the synchronization error ``eps_i`` (9), the coupling ``c_i`` and the adaptive gains (22)."""
+
+
+class LegSignals:
+    """``/controller/legs``: one JSON record per control cycle with each leg unit's ``dq_i``,
+    ``eps_i``, force and adaptive gains (``<key>_<leg>``), what the bus does not carry.
+
+    :meth:`on_command` is the controller node's command hook; the record of a cycle is written
+    with its last leg's command, at the plant time of that cycle's SYNC (``now_s``)."""
+
+    def __init__(self, recorder: Any, legs: int = LEGS) -> None:
+        self.recorder = recorder
+        self.legs = legs
+        self.now_s = 0.0
+        self._row: dict[str, float] = {}
+        self._units = {"dq": "m", "eps": "m", "force": "N"}
+
+    def on_command(self, cycle: int, step: int, leg: int, f: float, unit: Any) -> None:
+        state = unit.state()
+        row = self._row
+        row[f"force_{leg}"] = float(f)
+        for key in LEG_KEYS:
+            value = state.get(key)
+            if value is not None:
+                row[f"{key}_{leg}"] = float(value)
+        if leg == self.legs:
+            row["step"] = float(step)
+            self.recorder.record_signals(CONTROLLER_TOPIC, self.now_s, row)
+            self._row = {}

@@ -49,7 +49,6 @@ START_TIMEOUT_S = 60.0
 CLOSE_TIMEOUT_S = 120.0
 
 
-
 def _writer_main(
     conn: Connection,
     done: Connection,

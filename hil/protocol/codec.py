@@ -269,9 +269,7 @@ class Protocol:
         self._typed[pattern, leg] = entry
         return entry
 
-    def framer(
-        self, pattern: str, leg: int | None, **fixed: Number
-    ) -> Callable[..., can.Message]:
+    def framer(self, pattern: str, leg: int | None, **fixed: Number) -> Callable[..., can.Message]:
         """The typed encoder of ``pattern`` for ``leg`` as one compiled call: the values in the
         order of :data:`_TYPED_ARGS` (counter first) less the signals given constant values in
         ``fixed`` (range-checked now), the ``can.Message`` out -- the same frame as the

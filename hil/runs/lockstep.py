@@ -49,7 +49,7 @@ from hil.controllers.base import (
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import ConfigError, HilError, RunError
-from hil.logs.foxglove_scene import FoxgloveScene, TrajectoryPose
+from hil.logs.foxglove_scene import FoxgloveScene, LegSignals, TrajectoryPose
 from hil.logs.record import McapRecorder, record_truth
 from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
 from hil.node.controller_node import ControllerNode, CycleHook
@@ -677,6 +677,7 @@ def run_lockstep(
         logger.on_truth(cycle, t_s, p, f_applied)
         if recorder is not None:
             record_truth(recorder, t_s, p)
+            legs.now_s = t_s
 
     on_command = logger.on_command
 
@@ -691,10 +692,12 @@ def run_lockstep(
         )
         desired = TrajectoryPose(setup.workspace, setup.desired.times)
         FoxgloveScene(plant.params, desired=desired).attach(recorder)
+        legs = LegSignals(recorder)
 
         def on_command(cycle: int, step: int, leg: int, f: float, unit: LegUnit) -> None:
             logger.on_command(cycle, step, leg, f, unit)
             desired.step = step
+            legs.on_command(cycle, step, leg, f, unit)
 
     buses: list[can.BusABC] = []
     try:

@@ -486,9 +486,7 @@ def uses_kernel_sync(opts: RealtimeOptions, interface: str) -> bool:
             f"--sync kernel: interface {interface!r} has no broadcast manager; it needs "
             "--interface socketcan (or --sync python)"
         )
-    return opts.sync_source == "kernel" or (
-        opts.sync_source == "auto" and interface == "socketcan"
-    )
+    return opts.sync_source == "kernel" or (opts.sync_source == "auto" and interface == "socketcan")
 
 
 def kernel_sync_master(

@@ -219,7 +219,6 @@ class LatencyProbe:
         }
 
 
-
 LATENCY_KEYS = {
     "SYNC to each leg's feedback": "sync_to_feedback_us",
     "feedback to command": "feedback_to_command_us",
