@@ -213,3 +213,113 @@ def test_a_port_in_use_is_one_line_and_exit_2(
     assert status == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"--foxglove 127.0.0.1:{port}: cannot serve there" in err[0], err
+
+
+def _transforms(path: Path, child: str) -> list[tuple[int, Any]]:
+    """The ``child`` transforms of a log, decoded with the log's own protobuf schema."""
+    from mcap.reader import make_reader
+
+    out, cls = [], None
+    with open(path, "rb") as f:
+        for schema, _, message in make_reader(f).iter_messages(topics=["/tf"]):
+            if cls is None:
+                pool = descriptor_pool.DescriptorPool()
+                for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                    pool.Add(file)
+                cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            tf = cls.FromString(message.data)
+            if tf.child_frame_id == child:
+                out.append((message.log_time, tf))
+    return out
+
+
+def test_hil_run_serves_live_and_its_log_has_the_feedbacks_pose(tmp_path: Path) -> None:
+    """``hil run`` (the controller alone, its own process in a real setup; threads here on one
+    virtual bus): served live with transforms and frames; its log's platform pose is the
+    forward kinematics of the fed-back lengths; ``hil emulate``'s log has the true pose."""
+    import dataclasses
+    import uuid
+
+    import numpy as np
+
+    from hil.logs.foxglove_live import FoxgloveLive
+    from hil.platform.kinematics import Kinematics, rotation
+    from hil.platform.params import load_params
+    from hil.runs.lockstep import BusConfig, LoopConfig
+    from hil.runs.processes import run_controller, serve_emulator
+
+    cfg = LoopConfig(duration_s=0.3, bus=BusConfig("virtual", f"fox-{uuid.uuid4().hex}"))
+    emu_cfg = dataclasses.replace(cfg, record_path=tmp_path / "emulate.mcap")
+    ctl_cfg = dataclasses.replace(cfg, record_path=tmp_path / "run.mcap")
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(emu_cfg, timeout_s=30)
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    got: dict[str, Any] = {}
+    with FoxgloveLive("127.0.0.1", 0) as live:
+        listener = threading.Thread(target=_listen, args=(live.port, got), daemon=True)
+        listener.start()
+        emulator = threading.Thread(target=emulate)
+        emulator.start()
+        run_controller(ctl_cfg, timeout_s=30, live=live)
+        emulator.join(60)
+    listener.join(30)
+    assert not errors, errors
+    assert len(got["/can/virtual/frames"]) > 100 and len(got["/tf"]) > 10
+    params = load_params()
+    kin = Kinematics(params.base_joints_m, params.top_joints_m)
+    # the controller's log: each platform pose has the leg lengths last fed back before it
+    lengths: list[float | None] = [None] * 6
+    feedback = []
+    from mcap.reader import make_reader
+
+    with open(ctl_cfg.record_path, "rb") as f:  # type: ignore[arg-type]
+        # in the order recorded: a received frame keeps the bus's (here simulated) stamp, a
+        # sent one the wall time, so log-time order is not arrival order in this log
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            name = channel.topic.rsplit("/", 1)[-1]
+            if name.startswith("FEEDBACK_FD_"):
+                lengths[int(name[-1]) - 1] = json.loads(message.data)["position_m"]
+            elif name == "SYNC_FD" and None not in lengths:
+                feedback.append((message.log_time, list(lengths)))
+    measured = dict(feedback)
+    poses = _transforms(ctl_cfg.record_path, "platform")  # type: ignore[arg-type]
+    assert len(poses) > 5
+    for ns, tf in poses:
+        x, y, z, w = tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w
+        angles_r = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        p = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+        legs = p + kin.top @ angles_r.T - kin.base
+        assert np.abs(np.linalg.norm(legs, axis=1) - measured[ns]).max() < 1e-9
+    # the emulator's log: the true pose, as in a demo's
+    truth = {}
+    with open(emu_cfg.record_path, "rb") as f:  # type: ignore[arg-type]
+        for _, _, message in make_reader(f).iter_messages(topics=["/emulator/truth"]):
+            truth[message.log_time] = json.loads(message.data)
+    true_poses = _transforms(emu_cfg.record_path, "platform")  # type: ignore[arg-type]
+    assert len(true_poses) > 5
+    for ns, tf in true_poses:
+        row = truth[ns]
+        assert abs(tf.translation.z - row["Z"]) < 1e-12
+        r = rotation([row["alpha"], row["beta"], row["gamma"]])
+        x, y, z, w = tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w
+        assert (
+            abs(r[0, 1] - 2 * (x * y - z * w)) < 1e-9
+            and abs(r[2, 2] - (1 - 2 * (x * x + y * y))) < 1e-9
+        )
+
+
+def test_hil_run_foxglove_needs_a_recording(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--foxglove", "8765"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "give --record FILE.mcap too" in err[0], err

@@ -142,6 +142,7 @@ def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     _add_process_arguments(parser)
     _add_record_argument(parser)
     _add_arm_argument(parser)
+    _add_foxglove_argument(parser)
 
 
 def _print_stats(stats: object, path: str | None) -> None:
@@ -185,11 +186,18 @@ def _run_run(args: argparse.Namespace) -> int:
     from hil.runs.outcome import run_outcome
     from hil.runs.processes import LockstepTimeoutError, run_controller
 
+    endpoint = _foxglove_endpoint(args)
+    if endpoint is not None and not args.record:
+        raise ConfigError(
+            f"--foxglove {args.foxglove}: serves the recording as it is written; give --record "
+            "FILE.mcap too"
+        )
     _check_process_outputs(args)
     options = _realtime_options(args)
     cfg = _recording_config(args)
     profile = _profile(args)
     _check_bus(args, fd=profile.fd)
+    live = _open_live(endpoint)
     try:
         stats = run_controller(
             cfg,  # type: ignore[arg-type]
@@ -198,9 +206,13 @@ def _run_run(args: argparse.Namespace) -> int:
             timeout_s=args.timeout_s,
             realtime=args.realtime,
             options=options,  # type: ignore[arg-type]
+            live=live,  # type: ignore[arg-type]
         )
     except LockstepTimeoutError as exc:
         raise _alone_on_virtual(args, exc) from exc
+    finally:
+        if live is not None:
+            live.close()  # type: ignore[attr-defined]
     outcome = run_outcome(
         stats.extra,
         period_s=profile.period_s,

@@ -47,6 +47,8 @@ from foxglove.messages import (
     Vector3,
 )
 
+from hil.platform.errors import KinematicsError
+from hil.platform.kinematics import Kinematics
 from hil.platform.params import PlatformParams
 from hil.protocol.cia402 import State, state_from_statusword
 
@@ -166,12 +168,15 @@ def _transform(
     )
 
 
-def _plate(ns: int, name: str, frame: str, diameter: float, rgba: Any) -> SceneEntity:
+def _plate(
+    ns: int, name: str, frame: str, diameter: float, rgba: Any, about: str = ""
+) -> SceneEntity:
     return SceneEntity(
         timestamp=_stamp(ns),
         frame_id=frame,
         id=name,
         frame_locked=True,
+        metadata=[KeyValuePair(key="pose", value=about)] if about else None,
         cylinders=[
             CylinderPrimitive(
                 pose=_pose(),
@@ -184,9 +189,15 @@ def _plate(ns: int, name: str, frame: str, diameter: float, rgba: Any) -> SceneE
     )
 
 
+_SYNC = -1
+
+
 def _feedback_leg(topic: str) -> int:
-    """The leg of a ``/can/<bus>/FEEDBACK_<i>`` or ``.../FEEDBACK_FD_<i>`` topic, else 0."""
+    """The leg of a ``/can/<bus>/FEEDBACK_<i>`` or ``.../FEEDBACK_FD_<i>`` topic, ``_SYNC``
+    for the SYNC frames, else 0."""
     name = topic.rsplit("/", 1)[-1]
+    if topic.startswith("/can/") and name in ("SYNC", "SYNC_FD"):
+        return _SYNC
     if not name.startswith("FEEDBACK_"):
         return 0
     tail = name.rsplit("_", 1)[-1]
@@ -198,7 +209,12 @@ class FoxgloveScene:
     """The 3D channels of one recording, sampled at ``rate_hz`` from the truth it records.
 
     ``desired``: returns the trajectory's pose now (or ``None``: not known yet); called once per
-    sample. Attach with :meth:`attach` (``recorder.scene = scene``, channels registered)."""
+    sample. Attach with :meth:`attach` (``recorder.scene = scene``, channels registered).
+
+    ``from_feedback`` (a log without the truth: ``hil run``, the controller alone): the
+    ``platform`` pose is then the one the feedback measures, the forward kinematics of the leg
+    lengths fed back (``position_m`` of the FEEDBACK frames, 1 um steps), sampled at the SYNC
+    frames; the value is the Newton iteration's first guess (e.g. the trajectory's start)."""
 
     def __init__(
         self,
@@ -206,6 +222,7 @@ class FoxgloveScene:
         *,
         desired: Callable[[], Sequence[float] | None] | None = None,
         rate_hz: float = SCENE_RATE_HZ,
+        from_feedback: Sequence[float] | None = None,
     ) -> None:
         self.base = np.array(params.base_joints_m, dtype=float).reshape(LEGS, 3)
         self.top = np.array(params.top_joints_m, dtype=float).reshape(LEGS, 3)
@@ -221,6 +238,15 @@ class FoxgloveScene:
         self._feedback_topics: dict[str, int] = {}
         self._sink: SceneSink | None = None
         self._tf = self._scene = 0
+        self._kinematics: Kinematics | None = None
+        self._guess = np.zeros(6)
+        self.lengths: list[float | None] = [None] * LEGS
+        self.fk_failures = 0  # samples skipped: the fed-back lengths had no pose (FK failed)
+        self.pose_source = "true (the emulator's plant state)"
+        if from_feedback is not None:
+            self._kinematics = Kinematics(self.base, self.top)
+            self._guess = np.asarray(from_feedback, dtype=float).reshape(6)
+            self.pose_source = "measured (forward kinematics of the fed-back leg lengths)"
 
     def attach(self, sink: Any) -> FoxgloveScene:
         """Register ``/tf`` and ``/scene`` on ``sink`` (a recorder) and become its scene."""
@@ -236,26 +262,51 @@ class FoxgloveScene:
         return self
 
     # --- inputs (from the recorder) ----------------------------------------------------------
-    def on_signals(self, topic: str, signals: Mapping[str, float]) -> None:
-        """A decoded frame: a FEEDBACK frame's statusword is its drive's state."""
+    def on_signals(self, topic: str, t_s: float, signals: Mapping[str, float]) -> None:
+        """A decoded frame: a FEEDBACK frame's statusword is its drive's state (and, from the
+        feedback, its length); a SYNC frame is a sample's time from the feedback."""
         leg = self._feedback_topics.get(topic)
         if leg is None:
             leg = self._feedback_topics[topic] = _feedback_leg(topic)
-        if leg:
+        if leg > 0:
             status = signals.get("status")
             if status is not None:
                 sw = self.statusword[leg - 1] = int(status)
                 if state_from_statusword(sw) is not self._sampled_states[leg - 1]:
                     self._state_changed = True
+            if self._kinematics is not None and "position_m" in signals:
+                self.lengths[leg - 1] = float(signals["position_m"])
+        elif leg == _SYNC and self._kinematics is not None:
+            self._from_feedback(t_s)
 
     def on_truth(self, t_s: float, pose: Any) -> None:
         """The plant's pose at a SYNC: a sample when ``1 / rate_hz`` has passed, or when a
         drive's state changed since the last sample (each transition is seen when it happens)."""
+        if self._kinematics is not None:
+            return  # this scene's pose is the feedback's
         ns = round(t_s * 1e9)
+        if self._due(ns):
+            self.write(ns, np.asarray(pose, dtype=float))
+
+    def _due(self, ns: int) -> bool:
         if (ns < self._next_ns and not self._state_changed) or self._sink is None:
-            return
+            return False
         self._next_ns = ns + self.period_ns
-        self.write(ns, np.asarray(pose, dtype=float))
+        return True
+
+    def _from_feedback(self, t_s: float) -> None:
+        ns = round(t_s * 1e9)
+        lengths = self.lengths
+        if any(x is None for x in lengths) or not self._due(ns):
+            return
+        assert self._kinematics is not None
+        try:
+            pose = self._kinematics.forward(lengths, self._guess)
+        except KinematicsError:
+            self.fk_failures += 1
+            return
+        self._guess = pose
+        self.write(ns, pose)
 
     # --- output ------------------------------------------------------------------------------
     def messages(
@@ -274,7 +325,7 @@ class FoxgloveScene:
         lengths = np.sqrt(np.einsum("ij,ij->i", s, s))
         entities = [
             _plate(ns, "base_plate", "base", self.base_diameter, _BASE_COLOUR),
-            _plate(ns, "top_plate", "platform", self.top_diameter, _TOP_COLOUR),
+            _plate(ns, "top_plate", "platform", self.top_diameter, _TOP_COLOUR, self.pose_source),
         ]
         if desired is not None:
             entities.append(_plate(ns, "top_plate_desired", "platform_desired",
@@ -355,11 +406,16 @@ class LegSignals:
     ``eps_i``, force and adaptive gains (``<key>_<leg>``), what the bus does not carry.
 
     :meth:`on_command` is the controller node's command hook; the record of a cycle is written
-    with its last leg's command, at the plant time of that cycle's SYNC (``now_s``)."""
+    with its last leg's command (``legs``: the process's last leg), at ``now_s`` (lock-step in
+    one process: the plant time of that cycle's SYNC, set by the caller) or, with ``clock``, at
+    ``clock()`` (a process of its own: the wall time, as its sent frames are stamped)."""
 
-    def __init__(self, recorder: Any, legs: int = LEGS) -> None:
+    def __init__(
+        self, recorder: Any, legs: int = LEGS, clock: Callable[[], float] | None = None
+    ) -> None:
         self.recorder = recorder
         self.legs = legs
+        self.clock = clock
         self.now_s = 0.0
         self._row: dict[str, float] = {}
         self._units = {"dq": "m", "eps": "m", "force": "N"}
@@ -374,5 +430,6 @@ class LegSignals:
                 row[f"{key}_{leg}"] = float(value)
         if leg == self.legs:
             row["step"] = float(step)
-            self.recorder.record_signals(CONTROLLER_TOPIC, self.now_s, row)
+            now = self.now_s if self.clock is None else self.clock()
+            self.recorder.record_signals(CONTROLLER_TOPIC, now, row)
             self._row = {}

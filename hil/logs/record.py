@@ -202,7 +202,7 @@ class McapRecorder:
             cid = self.channel(topic, _schema_for(topic, units or {k: "" for k in signals}))
         self.write(cid, log_time_s, {"log_time_s": log_time_s, **signals})
         if self.scene is not None:
-            self.scene.on_signals(topic, signals)
+            self.scene.on_signals(topic, log_time_s, signals)
 
     # --- lifecycle ---------------------------------------------------------------------------
     def close(self) -> None:

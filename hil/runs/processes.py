@@ -30,6 +30,8 @@ from typing import Any
 import can
 
 from hil.errors import RunError
+from hil.logs.foxglove_live import FoxgloveLive
+from hil.logs.foxglove_scene import FoxgloveScene, LegSignals, TrajectoryPose
 from hil.logs.record import FrameRecorder, McapRecorder, record_truth
 from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
 from hil.node.controller_node import ControllerNode, CycleHook
@@ -89,11 +91,21 @@ Tap = FrameRecorder | ProcessFrameRecorder
 
 
 def open_recorder(
-    cfg: LoopConfig, setup: RunSetup, role: str, *, in_process: bool = True, **extra: str
+    cfg: LoopConfig,
+    setup: RunSetup,
+    role: str,
+    *,
+    in_process: bool = True,
+    scene: FoxgloveScene | None = None,
+    live: FoxgloveLive | None = None,
+    **extra: str,
 ) -> Recorder | None:
     """The recorder of a participant process (``cfg.record_path``; None: no recording), with
     the same ``run`` metadata as a lock-step run's plus ``role``. ``in_process=False`` (the
-    realtime loops): a writer process (:mod:`hil.logs.record_process`). Prints a ready line."""
+    realtime loops): a writer process (:mod:`hil.logs.record_process`). Prints a ready line.
+
+    ``scene`` (an in-process recorder): the 3D channels it records
+    (:mod:`hil.logs.foxglove_scene`); ``live``: the server that serves its channels."""
     if cfg.record_path is None:
         return None
     dbc_text = Path(setup.protocol.source).read_text(encoding="utf-8")
@@ -101,7 +113,9 @@ def open_recorder(
     metadata = run_metadata(cfg, setup.profile, params_source, dbc_text, mode=role, **extra)
     recorder: Recorder
     if in_process:
-        recorder = McapRecorder(cfg.record_path, metadata=metadata, dbc_text=dbc_text)
+        recorder = McapRecorder(cfg.record_path, metadata=metadata, dbc_text=dbc_text, live=live)
+        if scene is not None:
+            scene.attach(recorder)
     else:
         recorder = RecordingProcess(
             cfg.record_path,
@@ -169,7 +183,13 @@ def serve_emulator(
         spare.advance(setup.period_s)
     mode = "realtime, drives' own clock" if realtime else "lock-step, SYNC-driven"
     writer_process = realtime and opts.defer_recording
-    recorder = open_recorder(cfg, setup, f"emulate ({mode})", in_process=not writer_process)
+    recorder = open_recorder(
+        cfg,
+        setup,
+        f"emulate ({mode})",
+        in_process=not writer_process,
+        scene=FoxgloveScene(driven.plant.params),  # the truth it records; no desired pose
+    )
     tap = _tap_for(recorder, setup, cfg.bus.interface)
     enabled_at: list[int] = []  # the first SYNC at which every drive was operation enabled
     try:
@@ -259,6 +279,7 @@ def run_controller(
     metadata: Mapping[str, str] | None = None,
     before_close: Callable[[Recorder], None] | None = None,
     say: Callable[[str], None] = _say,
+    live: FoxgloveLive | None = None,
 ) -> ProcessStats:
     """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC.
 
@@ -266,31 +287,59 @@ def run_controller(
     before the enable handshake, GC control, mlockall where permitted). ``on_command``: the
     node's per-command hook (the realtime demo's log). ``metadata``: extra ``run`` metadata.
     ``before_close``: writes more to the recording before it is closed (the demo's truth).
+    ``live``: serves the recording's channels over Foxglove's WebSocket protocol (an
+    in-process recorder: lock-step, or a realtime follower).
+
+    An in-process recording carries the 3D channels (:mod:`hil.logs.foxglove_scene`): this
+    process has no truth, so the platform's pose there is the feedback's (forward kinematics of
+    the fed-back leg lengths), the desired pose the trajectory's at the controller's step.
 
     With ``cfg.record_path`` every frame the process receives (its own come back too:
     ``receive_own_messages``) and every frame it sends is recorded, with the run metadata; in
     a realtime master's run a writer process writes them, handed over once per cycle in the
     slack (:mod:`hil.logs.record_process`: none is dropped)."""
     setup = prepare(cfg)
-    node = make_controller(setup, cfg, legs=legs, sync_master=sync_master, on_command=on_command)
-    stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
     opts = options if options is not None else RealtimeOptions()
+    # the realtime master hands its log to a writer process once per cycle; a follower has no
+    # schedule to find slack in, so it writes as frames come
+    writer_process = realtime and sync_master and opts.defer_recording
+    in_process = cfg.record_path is not None and not writer_process
+    desired = TrajectoryPose(setup.workspace, setup.desired.times)
+    leg_signals: list[LegSignals] = []  # once the recorder is open
+    user_command = on_command
+
+    def on_command_all(cycle: int, step: int, leg: int, f: float, unit: Any) -> None:
+        desired.step = step
+        for signals in leg_signals:
+            signals.on_command(cycle, step, leg, f, unit)
+        if user_command is not None:
+            user_command(cycle, step, leg, f, unit)
+
+    node = make_controller(
+        setup,
+        cfg,
+        legs=legs,
+        sync_master=sync_master,
+        on_command=on_command_all if in_process else on_command,
+    )
+    stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
     if realtime:
         stats.extra["process"] = prepare_process(opts, say)
         if opts.warm_up:
             stats.extra["warm_up_s"] = round(warm_up(cfg), 3)
     mode = "realtime" if realtime else "lock-step"
-    # the realtime master hands its log to a writer process once per cycle; a follower has no
-    # schedule to find slack in, so it writes as frames come
-    writer_process = realtime and sync_master and opts.defer_recording
     recorder = open_recorder(
         cfg,
         setup,
         f"run ({mode}{', SYNC master' if sync_master else ''})",
         in_process=not writer_process,
+        scene=FoxgloveScene(setup.params, desired=desired, from_feedback=setup.start_pose),
+        live=live,
         legs=repr(list(legs)),
         **dict(metadata or {}),
     )
+    if isinstance(recorder, McapRecorder):
+        leg_signals.append(LegSignals(recorder, legs=max(legs), clock=time.time))
     tap = _tap_for(recorder, setup, cfg.bus.interface)
     try:
         _run_controller_loop(
