@@ -323,3 +323,69 @@ def test_hil_run_foxglove_needs_a_recording(capsys: pytest.CaptureFixture[str]) 
     assert main(["run", "--foxglove", "8765"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "give --record FILE.mcap too" in err[0], err
+
+
+def test_a_writer_process_serves_its_log_live(tmp_path: Path) -> None:
+    """A realtime loop's log is written by a writer process (hil/logs/record_process.py): with
+    an endpoint it serves the log there, the scene sampled from the truth it is handed."""
+    import numpy as np
+
+    from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess, SceneSpec
+    from hil.logs.replay import read_log
+    from hil.platform.params import load_params
+    from hil.runs.lockstep import LoopConfig, run_lockstep
+
+    source = tmp_path / "source.mcap"
+    run_lockstep(LoopConfig(duration_s=0.05, record_path=source))
+    frames = read_log(source).frames
+    truth = []
+    from mcap.reader import make_reader
+
+    with open(source, "rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=["/emulator/truth"]):
+            row = json.loads(m.data)
+            truth.append(
+                (m.log_time / 1e9, [row[k] for k in ("X", "Y", "Z", "alpha", "beta", "gamma")])
+            )
+    params = load_params()
+    spec = SceneSpec(
+        tuple(map(tuple, np.reshape(params.base_joints_m, (6, 3)).tolist())),
+        tuple(map(tuple, np.reshape(params.top_joints_m, (6, 3)).tolist())),
+    )
+    port = _free_port()
+    writer = RecordingProcess(tmp_path / "rt.mcap", metadata={}, dbc_text=None, dbc_path=None,
+                              bus_name="virtual", scene=spec, live=("127.0.0.1", port))  # fmt: skip
+    got: dict[str, Any] = {}
+    listener = threading.Thread(target=_listen, args=(port, got), daemon=True)
+    listener.start()
+    tap = ProcessFrameRecorder(writer)
+    deadline = time.monotonic() + 60
+    rounds = 0
+    # the log again and again (its time stamps later each round) until the client, which
+    # subscribes once the channels are advertised, has received both
+    while not (got.get("/tf") and got.get("/can/virtual/frames")) and time.monotonic() < deadline:
+        shift = rounds * 1.0
+        for _, msg in frames:
+            msg.timestamp += 1.0 if rounds else 0.0
+            tap(msg, "rx")
+        tap.flush()
+        for t_s, pose in truth:
+            writer.record_truth(t_s + shift, pose)
+        rounds += 1
+        time.sleep(0.05)
+    writer.close()
+    listener.join(30)
+    assert got.get("/tf") and got.get("/can/virtual/frames"), (rounds, list(got))
+    assert read_log(tmp_path / "rt.mcap").error is None
+
+
+def test_a_writer_process_on_a_port_in_use_is_a_usage_error(tmp_path: Path) -> None:
+    from hil.logs.record_process import RecordingProcess
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(ConfigError, match=f"--foxglove 127.0.0.1:{port}: cannot serve there"):
+            RecordingProcess(tmp_path / "x.mcap", metadata={}, dbc_text=None, dbc_path=None,
+                             bus_name="virtual", live=("127.0.0.1", port))  # fmt: skip

@@ -72,23 +72,7 @@ def _foxglove_endpoint(args: argparse.Namespace) -> tuple[str, int] | None:
         return None
     from hil.logs.foxglove_live import parse_endpoint
 
-    if getattr(args, "realtime", False):
-        raise ConfigError(
-            "--foxglove with --realtime: the live view serves lock-step runs for now; drop "
-            "--realtime (or open the recorded run.mcap in Foxglove afterwards)"
-        )
     return parse_endpoint(args.foxglove)
-
-
-def _open_live(endpoint: tuple[str, int] | None) -> object:
-    """The ``--foxglove`` server (a port in use is a usage error naming it)."""
-    if endpoint is None:
-        return None
-    from hil.logs.foxglove_live import FoxgloveLive
-
-    live = FoxgloveLive(*endpoint)
-    print(f"serving Foxglove's WebSocket protocol on {live.url}", flush=True)
-    return live
 
 
 def _run_demo(args: argparse.Namespace) -> int:
@@ -99,20 +83,15 @@ def _run_demo(args: argparse.Namespace) -> int:
     options = _realtime_options(args)
     cfg = _loop_config(args)
     _check_bus(args, fd=_profile(args).fd)
-    live = _open_live(endpoint)
-    try:
-        out = run_demo(
-            cfg,  # type: ignore[arg-type]
-            out_dir,
-            plots=not args.no_plots,
-            realtime=options if args.realtime else None,  # type: ignore[arg-type]
-            emulator=args.emulator,
-            live=live,
-            quiet=args.quiet,
-        )
-    finally:
-        if live is not None:
-            live.close()  # type: ignore[attr-defined]
+    out = run_demo(
+        cfg,  # type: ignore[arg-type]
+        out_dir,
+        plots=not args.no_plots,
+        realtime=options if args.realtime else None,  # type: ignore[arg-type]
+        emulator=args.emulator,
+        live=endpoint,
+        quiet=args.quiet,
+    )
     if not out["outcome"].ok:
         written = f" (written: results.json with the trip, the log, {len(out['figures'])} figures)"
         return _failed(args, out["outcome"], written)
@@ -197,7 +176,6 @@ def _run_run(args: argparse.Namespace) -> int:
     cfg = _recording_config(args)
     profile = _profile(args)
     _check_bus(args, fd=profile.fd)
-    live = _open_live(endpoint)
     try:
         stats = run_controller(
             cfg,  # type: ignore[arg-type]
@@ -206,13 +184,10 @@ def _run_run(args: argparse.Namespace) -> int:
             timeout_s=args.timeout_s,
             realtime=args.realtime,
             options=options,  # type: ignore[arg-type]
-            live=live,  # type: ignore[arg-type]
+            live=endpoint,
         )
     except LockstepTimeoutError as exc:
         raise _alone_on_virtual(args, exc) from exc
-    finally:
-        if live is not None:
-            live.close()  # type: ignore[attr-defined]
     outcome = run_outcome(
         stats.extra,
         period_s=profile.period_s,

@@ -16,11 +16,13 @@ from __future__ import annotations
 from typing import Any
 
 import foxglove
-
 from hil.errors import ConfigError
 
 DEFAULT_HOST = "127.0.0.1"
 SERVER_NAME = "stewart-hil"
+
+Endpoint = tuple[str, int]
+"""``(host, port)`` of a server still to be started, where the log is written (port 0: any)."""
 
 
 def parse_endpoint(text: str) -> tuple[str, int]:
@@ -99,3 +101,13 @@ class FoxgloveLive:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def serve(live: FoxgloveLive | Endpoint | None) -> tuple[FoxgloveLive | None, bool]:
+    """The server for a recorder: ``live`` itself, or one started on an endpoint (printing
+    where; the caller then owns it: ``True``)."""
+    if live is None or isinstance(live, FoxgloveLive):
+        return live, False
+    server = FoxgloveLive(*live)
+    print(f"serving Foxglove's WebSocket protocol on {server.url}", flush=True)
+    return server, True

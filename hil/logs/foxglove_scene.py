@@ -218,7 +218,7 @@ class FoxgloveScene:
 
     def __init__(
         self,
-        params: PlatformParams,
+        params: PlatformParams | Any,
         *,
         desired: Callable[[], Sequence[float] | None] | None = None,
         rate_hz: float = SCENE_RATE_HZ,
@@ -243,10 +243,22 @@ class FoxgloveScene:
         self.lengths: list[float | None] = [None] * LEGS
         self.fk_failures = 0  # samples skipped: the fed-back lengths had no pose (FK failed)
         self.pose_source = "true (the emulator's plant state)"
+        self.start_pose = None if from_feedback is None else tuple(map(float, from_feedback))
         if from_feedback is not None:
             self._kinematics = Kinematics(self.base, self.top)
             self._guess = np.asarray(from_feedback, dtype=float).reshape(6)
             self.pose_source = "measured (forward kinematics of the fed-back leg lengths)"
+
+    def spec(self) -> Any:
+        """This scene as plain data for a writer process (the desired pose stays here: a
+        writer process has no controller step)."""
+        from hil.logs.record_process import SceneSpec
+
+        return SceneSpec(
+            tuple(map(tuple, self.base.tolist())),
+            tuple(map(tuple, self.top.tolist())),
+            self.start_pose,
+        )
 
     def attach(self, sink: Any) -> FoxgloveScene:
         """Register ``/tf`` and ``/scene`` on ``sink`` (a recorder) and become its scene."""

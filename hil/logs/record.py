@@ -101,6 +101,7 @@ class McapRecorder:
         dbc_text: str | None = None,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         live: Any = None,
+        own_live: bool = False,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -121,6 +122,7 @@ class McapRecorder:
         self._closed = False
         self.scene: Any = None  # a hil.logs.foxglove_scene.FoxgloveScene, once attached
         self.live: Any = live  # a hil.logs.foxglove_live.FoxgloveLive, or None
+        self._own_live = own_live  # close() stops it too
         self._writer.add_metadata("stewart-hil", {"version": __version__})
         if metadata:
             self._writer.add_metadata("run", {k: str(v) for k, v in metadata.items()})
@@ -213,6 +215,8 @@ class McapRecorder:
             self._writer.finish()
         finally:
             self._stream.close()
+            if self._own_live:
+                self.live.close()
 
     def __enter__(self) -> McapRecorder:
         return self

@@ -29,13 +29,14 @@ import signal
 import struct
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import can
 
-from hil.errors import HilError
+from hil.errors import ConfigError, HilError
 from hil.protocol.frame_bytes import RX, TX, frame_flags, frame_from
 
 _FRAME = struct.Struct("<BdIHB")  # kind 0, timestamp, id, flags, payload length
@@ -57,8 +58,11 @@ def _writer_main(
     dbc_text: str | None,
     dbc_path: str | None,
     bus_name: str,
+    scene: SceneSpec | None = None,
+    live: tuple[str, int] | None = None,
 ) -> None:
-    """The writer process: batches from ``conn`` into the MCAP file, counts back on ``done``."""
+    """The writer process: batches from ``conn`` into the MCAP file, counts back on ``done``
+    (``live``: serves the log's channels too; its start's outcome is the first message)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     with contextlib.suppress(OSError, AttributeError):  # never compete with the loop
@@ -68,9 +72,22 @@ def _writer_main(
     from hil.logs.record import FrameRecorder, McapRecorder, record_truth
     from hil.protocol.codec import Protocol
 
-    recorder = McapRecorder(path, metadata=metadata, dbc_text=dbc_text)
+    server = None
+    if live is not None:
+        from hil.logs.foxglove_live import FoxgloveLive
+
+        try:
+            server = FoxgloveLive(*live)
+        except ConfigError as exc:
+            done.send_bytes(b"error:" + str(exc).encode())
+            return
+    recorder = McapRecorder(
+        path, metadata=metadata, dbc_text=dbc_text, live=server, own_live=server is not None
+    )
+    if scene is not None:
+        scene.attach(recorder)
     frames = FrameRecorder(recorder, Protocol.load(dbc_path), bus_name)
-    done.send_bytes(b"ready")
+    done.send_bytes(b"ready" if server is None else f"ready:{server.url}".encode())
     ended = "end of run"
     try:
         while True:
@@ -102,6 +119,23 @@ def _writer_main(
         done.send_bytes(json.dumps({**frames.stats(), "writer": ended}).encode())
 
 
+@dataclass(frozen=True)
+class SceneSpec:
+    """The 3D channels of a log a writer process writes (:mod:`hil.logs.foxglove_scene`), as
+    plain data for the child: the joints, and the pose's source: ``start_pose`` None, the truth
+    the log records (an emulator's); else the feedback's forward kinematics from there (a
+    controller's, whose truth, if any, is written only at the end)."""
+
+    base_joints_m: tuple[tuple[float, ...], ...]
+    top_joints_m: tuple[tuple[float, ...], ...]
+    start_pose: tuple[float, ...] | None = None
+
+    def attach(self, recorder: Any) -> None:
+        from hil.logs.foxglove_scene import FoxgloveScene
+
+        FoxgloveScene(self, from_feedback=self.start_pose).attach(recorder)
+
+
 class _Pose(list):  # type: ignore[type-arg]
     """A pose list with numpy's ``tolist`` (what :func:`hil.logs.record.record_truth` calls)."""
 
@@ -120,6 +154,8 @@ class RecordingProcess:
         dbc_text: str | None,
         dbc_path: str | Path | None,
         bus_name: str,
+        scene: SceneSpec | None = None,
+        live: tuple[str, int] | None = None,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -137,6 +173,8 @@ class RecordingProcess:
                 dbc_text,
                 None if dbc_path is None else str(dbc_path),
                 bus_name,
+                scene,
+                live,
             ),
             name="mcap-writer",
             daemon=False,
@@ -147,7 +185,12 @@ class RecordingProcess:
         if not self._done.poll(START_TIMEOUT_S):
             self._process.kill()
             raise HilError(f"recording '{self.path}': the writer process did not start")
-        self._done.recv_bytes()
+        started = self._done.recv_bytes()
+        if started.startswith(b"error:"):  # the live server could not start: a usage error
+            self._process.join(START_TIMEOUT_S)
+            raise ConfigError(started[len(b"error:") :].decode())
+        if started.startswith(b"ready:"):
+            print(f"serving Foxglove's WebSocket protocol on {started[6:].decode()}", flush=True)
         self._fd = self._conn.fileno()
         with contextlib.suppress(OSError):  # else 64 KiB: more batches wait in our buffer
             fcntl.fcntl(self._fd, _F_SETPIPE_SZ, PIPE_BYTES)

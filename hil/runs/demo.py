@@ -65,9 +65,10 @@ def run_demo(
     in a ``"thread"`` or a child ``"process"``) instead of lock-step; stats.json then holds the
     realtime statistics and ``latency.png`` the cycle latency histograms.
 
-    ``live`` (lock-step): a :class:`hil.logs.foxglove_live.FoxgloveLive` serving the log's
-    channels as they are written. Progress (:mod:`hil.progress`): the SYNC cycles of a lock-step
-    run against their bound, and a summary table at the end; ``quiet``: neither."""
+    ``live``: the ``(host, port)`` (lock-step: or a :class:`hil.logs.foxglove_live.FoxgloveLive`)
+    that serves the log's channels as they are written. Progress (:mod:`hil.progress`): the
+    SYNC cycles of a lock-step run against their bound, and a summary table at the end;
+    ``quiet``: neither."""
     profile, max_cycles = _validate(cfg)  # every input, before any output is created
     out_dir.mkdir(parents=True, exist_ok=True)
     if cfg.record_path is None:
@@ -80,7 +81,7 @@ def run_demo(
                 cfg, progress=lambda k: bar.update(), live=live
             )
     else:
-        result = run_realtime(cfg, realtime, emulator=emulator)
+        result = run_realtime(cfg, realtime, emulator=emulator, live=live)
     wall_run = time.perf_counter() - t0
     name = cfg.controller
     outcome = run_outcome(

@@ -49,6 +49,7 @@ from hil.controllers.base import (
 )
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import ConfigError, HilError, RunError
+from hil.logs.foxglove_live import serve
 from hil.logs.foxglove_scene import FoxgloveScene, LegSignals, TrajectoryPose
 from hil.logs.record import McapRecorder, record_truth
 from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
@@ -658,8 +659,8 @@ def run_lockstep(
 
     ``injector(cycle)`` (tests, fault injection) returns frames that a foreign node sends on
     the bus right after SYNC ``cycle``, from a bus of its own. ``live``: a
-    :class:`hil.logs.foxglove_live.FoxgloveLive` that serves the recording's channels as they
-    are written (needs ``cfg.record_path``).
+    :class:`hil.logs.foxglove_live.FoxgloveLive`, or the ``(host, port)`` to start one on, that
+    serves the recording's channels as they are written (needs ``cfg.record_path``).
 
     The recording carries the platform for Foxglove's 3D panel (:mod:`hil.logs.foxglove_scene`):
     sampled from the truth it records (the plant's pose at each SYNC, the run log's source too),
@@ -684,11 +685,13 @@ def run_lockstep(
     recorder = None
     if cfg.record_path is not None:
         dbc_text = Path(protocol.source).read_text(encoding="utf-8")
+        server, owned = serve(live)  # before the file: a port in use is a usage error
         recorder = McapRecorder(
             cfg.record_path,
             metadata=run_metadata(cfg, profile, params.source, dbc_text, mode="lock-step"),
             dbc_text=dbc_text,
-            live=live,
+            live=server,
+            own_live=owned,
         )
         desired = TrajectoryPose(setup.workspace, setup.desired.times)
         FoxgloveScene(plant.params, desired=desired).attach(recorder)

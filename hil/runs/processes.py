@@ -29,8 +29,8 @@ from typing import Any
 
 import can
 
-from hil.errors import RunError
-from hil.logs.foxglove_live import FoxgloveLive
+from hil.errors import ConfigError, RunError
+from hil.logs.foxglove_live import Endpoint, FoxgloveLive, serve
 from hil.logs.foxglove_scene import FoxgloveScene, LegSignals, TrajectoryPose
 from hil.logs.record import FrameRecorder, McapRecorder, record_truth
 from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
@@ -97,7 +97,7 @@ def open_recorder(
     *,
     in_process: bool = True,
     scene: FoxgloveScene | None = None,
-    live: FoxgloveLive | None = None,
+    live: FoxgloveLive | Endpoint | None = None,
     **extra: str,
 ) -> Recorder | None:
     """The recorder of a participant process (``cfg.record_path``; None: no recording), with
@@ -105,7 +105,9 @@ def open_recorder(
     realtime loops): a writer process (:mod:`hil.logs.record_process`). Prints a ready line.
 
     ``scene`` (an in-process recorder): the 3D channels it records
-    (:mod:`hil.logs.foxglove_scene`); ``live``: the server that serves its channels."""
+    (:mod:`hil.logs.foxglove_scene`; a writer process gets it as data, without the desired
+    pose); ``live``: the server that serves its channels, or the ``(host, port)`` to start one
+    on, in this process or in the writer process."""
     if cfg.record_path is None:
         return None
     dbc_text = Path(setup.protocol.source).read_text(encoding="utf-8")
@@ -113,7 +115,10 @@ def open_recorder(
     metadata = run_metadata(cfg, setup.profile, params_source, dbc_text, mode=role, **extra)
     recorder: Recorder
     if in_process:
-        recorder = McapRecorder(cfg.record_path, metadata=metadata, dbc_text=dbc_text, live=live)
+        server, owned = serve(live)
+        recorder = McapRecorder(
+            cfg.record_path, metadata=metadata, dbc_text=dbc_text, live=server, own_live=owned
+        )
         if scene is not None:
             scene.attach(recorder)
     else:
@@ -123,9 +128,22 @@ def open_recorder(
             dbc_text=dbc_text,
             dbc_path=setup.protocol.source,
             bus_name=cfg.bus.interface,
+            scene=None if scene is None else scene.spec(),
+            live=_endpoint(live),
         )
     print(f"recording to {cfg.record_path}", flush=True)
     return recorder
+
+
+def _endpoint(live: FoxgloveLive | Endpoint | None) -> Endpoint | None:
+    """Where a writer process serves (it starts its own server: one of this process cannot
+    serve what it writes)."""
+    if isinstance(live, FoxgloveLive):
+        raise ConfigError(
+            "live view of a realtime log: give the writer process an endpoint (host, port), "
+            "not a server of this process"
+        )
+    return live
 
 
 def _tap_for(recorder: Recorder | None, setup: RunSetup, bus_name: str) -> Tap | None:
@@ -279,7 +297,7 @@ def run_controller(
     metadata: Mapping[str, str] | None = None,
     before_close: Callable[[Recorder], None] | None = None,
     say: Callable[[str], None] = _say,
-    live: FoxgloveLive | None = None,
+    live: FoxgloveLive | Endpoint | None = None,
 ) -> ProcessStats:
     """Leg units ``legs`` on their own bus; with ``sync_master`` also the cycle's SYNC.
 
@@ -287,8 +305,9 @@ def run_controller(
     before the enable handshake, GC control, mlockall where permitted). ``on_command``: the
     node's per-command hook (the realtime demo's log). ``metadata``: extra ``run`` metadata.
     ``before_close``: writes more to the recording before it is closed (the demo's truth).
-    ``live``: serves the recording's channels over Foxglove's WebSocket protocol (an
-    in-process recorder: lock-step, or a realtime follower).
+    ``live``: serves the recording's channels over Foxglove's WebSocket protocol: a server of
+    this process (an in-process recorder), or the ``(host, port)`` to start one on where the
+    log is written (this process, or the realtime master's writer process).
 
     An in-process recording carries the 3D channels (:mod:`hil.logs.foxglove_scene`): this
     process has no truth, so the platform's pose there is the feedback's (forward kinematics of

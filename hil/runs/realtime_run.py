@@ -62,15 +62,17 @@ def run_realtime(
     timeout_s: float = 10.0,
     emulator: str = "thread",
     say: Callable[[str], None] = _say,
+    live: tuple[str, int] | None = None,
 ) -> RealtimeResult:
     """Run ``cfg`` in wall-clock time (the controller here, the emulator in a child process
     or a thread); the same log and Table 2 inputs as :func:`hil.runs.lockstep.run_lockstep`, plus
-    the realtime statistics."""
+    the realtime statistics. ``live``: where the controller's log is served live
+    (:func:`hil.runs.processes.run_controller`)."""
     if emulator not in EMULATOR_PLACES:
         raise ConfigError(f"--emulator: value {emulator!r} is not one of {EMULATOR_PLACES}")
     opts = opts if opts is not None else RealtimeOptions()
     if emulator == "process" and cfg.bus.interface == "virtual" and cfg.bus.channel is None:
-        return _run_with_child(cfg, opts, timeout_s=timeout_s, say=say)
+        return _run_with_child(cfg, opts, timeout_s=timeout_s, say=say, live=live)
     setup = prepare(cfg)
     bus = cfg.bus
     if bus.channel is None:  # both participants on one fresh virtual channel
@@ -122,6 +124,7 @@ def run_realtime(
             metadata={"composition": "realtime demo: emulator thread + controller"},
             before_close=write_truth,
             say=say,
+            live=live,
         )
     finally:
         thread.join(EMULATOR_JOIN_S)
@@ -214,7 +217,12 @@ def _emulator_child(
 
 
 def _run_with_child(
-    cfg: LoopConfig, opts: RealtimeOptions, *, timeout_s: float, say: Callable[[str], None]
+    cfg: LoopConfig,
+    opts: RealtimeOptions,
+    *,
+    timeout_s: float,
+    say: Callable[[str], None],
+    live: tuple[str, int] | None = None,
 ) -> RealtimeResult:
     """The emulator in a child process (its own interpreter and GIL, on the other core), on a
     socket pair (:mod:`hil.bus.pair_bus`); the controller and SYNC master here."""
@@ -270,6 +278,7 @@ def _run_with_child(
             metadata={"composition": "realtime demo: emulator child process + controller"},
             before_close=before_close if cfg.record_path is not None else None,
             say=say,
+            live=live,
         )
         if not got:
             got.append(collect())
