@@ -222,3 +222,22 @@ def test_the_shipped_layout_names_what_the_log_has(run: tuple[Path, RunResult]) 
     assert layout["configById"]["3D!platform"]["topics"]["/scene"]["visible"]
     panels = json.dumps(layout["layout"])
     assert all(panel in panels for panel in layout["configById"])
+
+
+def test_controller_legs_hold_each_units_values_per_cycle(run: tuple[Path, RunResult]) -> None:
+    """/controller/legs: one record per trajectory step, the forces the run log has (the same
+    hook), and each unit's dq_i within the feedback's resolution of the run log's (which
+    takes the true lengths)."""
+    path, result = run
+    rows = {}
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=["/controller/legs"]):
+            row = json.loads(message.data)
+            rows[int(row["step"])] = row
+    log = result.log
+    assert sorted(rows) == list(range(len(log.t_s)))
+    for step, row in rows.items():
+        assert [row[f"force_{i}"] for i in range(1, 7)] == log.force[step].tolist()
+        dq = np.array([row[f"dq_{i}"] for i in range(1, 7)])
+        assert np.abs(dq - log.dq[step]).max() < 2e-5
+        assert all(f"eps_{i}" in row and f"c_{i}" in row for i in range(1, 7))

@@ -50,7 +50,8 @@ from hil.controllers.base import (
 from hil.controllers.regressor import ESTIMATE_KEYS, PARAMETER_LABELS, true_parameters
 from hil.errors import ConfigError, HilError, RunError
 from hil.logs.foxglove_live import serve
-from hil.logs.foxglove_scene import FoxgloveScene, LegSignals, TrajectoryPose
+from hil.logs.foxglove_scene import FoxgloveScene, TrajectoryPose
+from hil.logs.leg_signals import LegSignals
 from hil.logs.record import McapRecorder, record_truth
 from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog, log_every
 from hil.node.controller_node import ControllerNode, CycleHook

@@ -31,7 +31,8 @@ import can
 
 from hil.errors import ConfigError, RunError
 from hil.logs.foxglove_live import Endpoint, FoxgloveLive, serve
-from hil.logs.foxglove_scene import FoxgloveScene, LegSignals, TrajectoryPose
+from hil.logs.foxglove_scene import FoxgloveScene, TrajectoryPose
+from hil.logs.leg_signals import LegSignals
 from hil.logs.record import FrameRecorder, McapRecorder, record_truth
 from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
 from hil.node.controller_node import ControllerNode, CycleHook
