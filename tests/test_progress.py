@@ -108,3 +108,34 @@ def test_replay_onto_bus_counts_frames(tmp_path, capsys, monkeypatch):  # type: 
     assert main([*args, "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "replay: " not in out.replace(f"{log}:", "") and "| work |" not in out
+
+
+def test_compare_counts_runs_and_quiet_drops_the_run_lines(tmp_path, capsys, monkeypatch):  # type: ignore[no-untyped-def]
+    """The CLI's side of hil compare's progress: one bar step per finished run (the campaign
+    itself is hil/runs/compare.py's, exercised in tests/test_compare.py; here it only reports
+    two finished runs)."""
+    from types import SimpleNamespace
+
+    import hil.progress
+    import hil.runs.compare
+    from hil.cli import main
+
+    def fake_compare(cfg, out_dir, *, progress, **kwargs):  # type: ignore[no-untyped-def]
+        for name in kwargs["controllers"]:
+            progress(f"{name}: normal end")
+        (out_dir / "report.md").write_text("report\n")
+        return SimpleNamespace(beyond_failed={}, files=[], wall_s=0.0, failed={})
+
+    monkeypatch.setattr(hil.runs.compare, "run_compare", fake_compare)
+    monkeypatch.setattr(hil.progress, "PLAIN_INTERVAL_S", 0.0)
+    args = ["compare", "--out", str(tmp_path), "--controller", "fafs,pid"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "  ran fafs: normal end" in out and "  ran pid: normal end" in out
+    lines = [ln for ln in out.splitlines() if ln.startswith("compare: ")]
+    assert len(lines) == 2 and all("/2 runs" in ln for ln in lines)  # one per run, of 2
+    assert "| compare | 2 runs |" in out
+    assert main([*args, "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "ran " not in out and "compare: " not in out and "| work |" not in out
+    assert "report" in out  # the report itself stays
