@@ -13,11 +13,15 @@ nothing.
 * Against the FD profile's frame rate at 1 kHz: per cycle SYNC_FD, 6 FEEDBACK_FD and 6 UNIT
   (13 frames), plus the six drives' heartbeats at 10 Hz: 13,060 frames/s. Target: recording
   at least 3x that.
+* **With the 3D channels** (issue 15, :mod:`hil.logs.foxglove_scene`): the same frames with a
+  scene attached and the truth handed at each SYNC (as a lock-step run's recorder has it), and
+  what the scene alone costs per sample and per second of run.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -38,6 +42,7 @@ REPEATS = 3
 FRAMES_PER_CYCLE = 13  # SYNC_FD + 6 FEEDBACK_FD + 6 UNIT
 HEARTBEATS_PER_S = 6 * 10  # six drives at 10 Hz
 TARGET_RATIO = 3.0
+COST_SAMPLES = 500
 
 
 def _truth(path: Path) -> list[np.ndarray]:
@@ -66,30 +71,40 @@ def main() -> None:
         sync_id = protocol.message("SYNC_FD").frame_id
         params = load_params()
 
-        def record(out: Path, scene: bool) -> tuple[float, McapRecorder]:
+        def record(out: Path, scene: bool, truth_log: bool) -> tuple[float, McapRecorder]:
+            """The frames as a tap records them; ``scene``: the 3D channels too, sampled from
+            the truth at each SYNC; ``truth_log``: the truth recorded too (/emulator/truth, as
+            in a lock-step run's log; it then feeds the scene, as there)."""
             t0 = time.perf_counter()
             with McapRecorder(out, dbc_text=Path(protocol.source).read_text()) as recorder:
-                if scene:  # the 3D channels, sampled from the truth at each SYNC
-                    FoxgloveScene(params).attach(recorder)
+                sampler = FoxgloveScene(params).attach(recorder) if scene else None
                 tap = FrameRecorder(recorder, protocol, "bench")
                 k = 0
                 for _, msg in frames:
                     tap(msg, "rx")
-                    if scene and msg.arbitration_id == sync_id and k < len(truth):
-                        record_truth(recorder, msg.timestamp, truth[k])
+                    if msg.arbitration_id == sync_id and k < len(truth):
+                        if truth_log:
+                            record_truth(recorder, msg.timestamp, truth[k])
+                        elif sampler is not None:
+                            sampler.on_truth(msg.timestamp, truth[k])
                         k += 1
             return time.perf_counter() - t0, recorder
 
-        record_s, scene_s = [], []
+        variants = {"frames": (False, False), "3d": (True, False), "all": (True, True)}
+        best: dict[str, float] = {}
+        sizes: dict[str, int] = {}
         for i in range(REPEATS):
-            out = Path(tmp) / f"rec{i}.mcap"
-            seconds, recorder = record(out, scene=False)
-            record_s.append(seconds)
-            recorded = recorder.frames_recorded.get("bench", 0)
-            seconds, scene_recorder = record(Path(tmp) / f"scene{i}.mcap", scene=True)
-            scene_s.append(seconds)
-        size = out.stat().st_size
-        scene_size = (Path(tmp) / f"scene{REPEATS - 1}.mcap").stat().st_size
+            for name, (scene, truth_log) in variants.items():
+                out = Path(tmp) / f"{name}{i}.mcap"
+                seconds, recorder = record(out, scene, truth_log)
+                best[name] = min(best.get(name, math.inf), seconds)
+                sizes[name] = out.stat().st_size
+                if name == "frames":
+                    recorded = recorder.frames_recorded.get("bench", 0)
+                if name == "3d":
+                    samples = recorder.scene.samples
+        out = Path(tmp) / f"frames{REPEATS - 1}.mcap"
+        size = sizes["frames"]
 
         decode_s = []
         for _ in range(REPEATS):
@@ -100,20 +115,44 @@ def main() -> None:
                 decoder.decode(msg)
             decode_s.append(time.perf_counter() - t0)
 
-    rec_rate = n / min(record_s)
+        # the 3D channels' own cost, per sample and per second of a 1 kHz run
+        with McapRecorder(Path(tmp) / "cost.mcap") as recorder:
+            scene = FoxgloveScene(params).attach(recorder)
+            pose = truth[len(truth) // 2]
+            t0 = time.perf_counter()
+            for i in range(COST_SAMPLES):
+                scene.write(i * 20_000_000, pose)
+            sample_us = (time.perf_counter() - t0) / COST_SAMPLES * 1e6
+            recorder.scene = None  # the truth record alone
+            t0 = time.perf_counter()
+            for i in range(COST_SAMPLES):
+                record_truth(recorder, i * 1e-3, pose)
+            truth_us = (time.perf_counter() - t0) / COST_SAMPLES * 1e6
+
+    rec_rate = n / best["frames"]
     dec_rate = n / min(decode_s)
     print(f"recording (raw + all signals decoded, zstd):  {rec_rate:>10,.0f} frames/s "
           f"({size / n:.0f} bytes/frame in the file)")  # fmt: skip
-    scene_rate = n / min(scene_s)
-    print(f"  with the 3D channels (/tf, /scene at {SCENE_RATE_HZ:g} Hz + truth):"
-          f"{scene_rate:>10,.0f} frames/s ({scene_size / n:.0f} bytes/frame; "
-          f"{scene_recorder.scene.samples} scene samples)")  # fmt: skip
+    scene_rate = n / best["3d"]
+    all_rate = n / best["all"]
+    print(f"  + the 3D channels (/tf, /scene, {samples} samples):    {scene_rate:>10,.0f} frames/s "
+          f"({sizes['3d'] / n:.0f} bytes/frame)")  # fmt: skip
+    print(f"  + the truth they are sampled from (a demo's log): {all_rate:>10,.0f} frames/s "
+          f"({sizes['all'] / n:.0f} bytes/frame)")  # fmt: skip
+    scene_ms = SCENE_RATE_HZ * sample_us / 1000  # per second of run
+    frames_ms = fd_rate / rec_rate * 1000  # recording the FD profile's traffic, per second
+    print(f"  their cost: {sample_us:.0f} us per scene sample (9 transforms, 1 scene update): "
+          f"{scene_ms:.1f} ms per second of run at {SCENE_RATE_HZ:g} Hz, "
+          f"{100 * scene_ms / frames_ms:.1f} % of recording the FD profile's frames "
+          f"({frames_ms:.0f} ms/s); the truth they read, {truth_us:.0f} us per record, "
+          "is in every emulator's log anyway")  # fmt: skip
     print(f"frames recorded: {recorded} of {n}; read back: {len(contents.frames)}")
     print(f"replay-decode (verified read + DBC decode):   {dec_rate:>10,.0f} frames/s")
     print(f"FD profile at {profile.rate_hz:g} Hz:  {fd_rate:>10,.0f} frames/s "
           f"({FRAMES_PER_CYCLE} per cycle + {HEARTBEATS_PER_S} heartbeats/s)")  # fmt: skip
     print(f"with the 3D channels / FD frame rate: {scene_rate / fd_rate:.1f}x "
-          f"(target >= {TARGET_RATIO:g}x)")  # fmt: skip
+          f"(target >= {TARGET_RATIO:g}x); "
+          f"with the truth too: {all_rate / fd_rate:.1f}x")  # fmt: skip
     print(f"recording / FD frame rate: {rec_rate / fd_rate:.1f}x (target >= {TARGET_RATIO:g}x); "
           f"replay-decode / FD frame rate: {dec_rate / fd_rate:.1f}x")  # fmt: skip
 
