@@ -7,7 +7,7 @@ channel (same chunks, same CRCs, same verifier):
 
 * ``/tf`` (``foxglove.FrameTransform``): ``base`` (the base plate, at the world frame: the
   parameter file's world frame is at the centre of the base plate, z up), ``platform`` (the
-  emulator's true pose), ``platform_desired`` (the trajectory's pose) and ``leg_1`` ..
+  true pose, or the measured one: below), ``platform_desired`` (the trajectory's) and ``leg_1`` ..
   ``leg_6`` (at each base joint ``b_i``, z along the leg towards its top joint), all children
   of ``world``;
 * ``/scene`` (``foxglove.SceneUpdate``): the base and top plates and the six legs as cylinders
@@ -16,7 +16,9 @@ channel (same chunks, same CRCs, same verifier):
 
 Sources. The true pose is what the recorder already records as ``/emulator/truth`` (the plant's
 state at each SYNC, :func:`hil.logs.record.record_truth`): the scene is sampled from those very
-values, so its ``platform`` transform reproduces the truth channel exactly. The drive states are
+values, so its ``platform`` transform reproduces the truth channel exactly. A log without the
+truth (the controller's process: ``from_feedback``) has the pose the feedback measures instead,
+the forward kinematics of the fed-back leg lengths, sampled at the SYNC frames. The drive states are
 the statuswords of the FEEDBACK frames the recorder records (what the controller sees). The
 desired pose is the trajectory's (``desired``: a callable the run's composition gives, the pose
 at the trajectory step the controller is at; ``None`` before the run is active): the bus does not
