@@ -223,6 +223,7 @@ def _transforms(path: Path, child: str) -> list[tuple[int, Any]]:
     with open(path, "rb") as f:
         for schema, _, message in make_reader(f).iter_messages(topics=["/tf"]):
             if cls is None:
+                assert schema is not None
                 pool = descriptor_pool.DescriptorPool()
                 for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
                     pool.Add(file)

@@ -73,7 +73,8 @@ def _decoded(path: Path) -> tuple[dict[str, list[tuple[int, Any]]], dict[int, di
             assert schema is not None and schema.encoding == "protobuf"
             assert channel.message_encoding == "protobuf"
             if schema.id not in classes:
-                sdk = {"/tf": FrameTransform, "/scene": SceneUpdate}[channel.topic].get_schema()
+                sdk_class: Any = {"/tf": FrameTransform, "/scene": SceneUpdate}[channel.topic]
+                sdk = sdk_class.get_schema()
                 assert (schema.name, schema.encoding, schema.data) == (
                     sdk.name, sdk.encoding, sdk.data
                 )  # fmt: skip
@@ -101,7 +102,7 @@ def test_every_3d_message_decodes_against_the_sdks_schemas(run: tuple[Path, RunR
     # plus one at each SYNC after a drive changed its state (a few, at the enable and the stop)
     periodic = sync_cycles * period_s * SCENE_RATE_HZ
     assert periodic <= samples <= periodic + 12
-    children = defaultdict(int)
+    children: dict[str, int] = defaultdict(int)
     for ns, tf in messages["/tf"]:
         assert tf.parent_frame_id == "world"
         assert tf.timestamp.seconds * 10**9 + tf.timestamp.nanos == ns

@@ -48,6 +48,7 @@ from foxglove.messages import (
     Timestamp,
     Vector3,
 )
+from numpy.typing import ArrayLike
 
 from hil.platform.errors import KinematicsError
 from hil.platform.kinematics import Kinematics
@@ -95,9 +96,9 @@ class SceneSink(Protocol):
     def write_bytes(self, channel_id: int, log_time_ns: int, data: bytes) -> None: ...
 
 
-def quaternion(angles: Sequence[float]) -> tuple[float, float, float, float]:
+def quaternion(angles: ArrayLike) -> tuple[float, float, float, float]:
     """``(x, y, z, w)`` of ``R = Rz(gamma) Ry(beta) Rx(alpha)``: ``q_z q_y q_x``."""
-    a, b, g = (0.5 * float(v) for v in angles)
+    a, b, g = (0.5 * float(v) for v in np.asarray(angles, dtype=float).reshape(3))
     ca, sa, cb, sb, cg, sg = (
         math.cos(a),
         math.sin(a),
@@ -157,15 +158,13 @@ def _pose(position: Sequence[float] = (0.0, 0.0, 0.0), q: Sequence[float] = _IDE
 
 
 def _transform(
-    ns: int, child: str, translation: Sequence[float], q: Sequence[float]
+    ns: int, child: str, t: Sequence[float] | np.ndarray, q: Sequence[float]
 ) -> FrameTransform:
     return FrameTransform(
         timestamp=_stamp(ns),
         parent_frame_id=WORLD,
         child_frame_id=child,
-        translation=Vector3(
-            x=float(translation[0]), y=float(translation[1]), z=float(translation[2])
-        ),
+        translation=Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
         rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
     )
 
@@ -222,9 +221,9 @@ class FoxgloveScene:
         self,
         params: PlatformParams | Any,
         *,
-        desired: Callable[[], Sequence[float] | None] | None = None,
+        desired: Callable[[], ArrayLike | None] | None = None,
         rate_hz: float = SCENE_RATE_HZ,
-        from_feedback: Sequence[float] | None = None,
+        from_feedback: ArrayLike | None = None,
     ) -> None:
         self.base = np.array(params.base_joints_m, dtype=float).reshape(LEGS, 3)
         self.top = np.array(params.top_joints_m, dtype=float).reshape(LEGS, 3)
@@ -245,7 +244,11 @@ class FoxgloveScene:
         self.lengths: list[float | None] = [None] * LEGS
         self.fk_failures = 0  # samples skipped: the fed-back lengths had no pose (FK failed)
         self.pose_source = "true (the emulator's plant state)"
-        self.start_pose = None if from_feedback is None else tuple(map(float, from_feedback))
+        self.start_pose = (
+            None
+            if from_feedback is None
+            else tuple(float(v) for v in np.asarray(from_feedback, dtype=float).reshape(6))
+        )
         if from_feedback is not None:
             self._kinematics = Kinematics(self.base, self.top)
             self._guess = np.asarray(from_feedback, dtype=float).reshape(6)
@@ -315,7 +318,9 @@ class FoxgloveScene:
             return
         assert self._kinematics is not None
         try:
-            pose = self._kinematics.forward(lengths, self._guess)
+            pose = self._kinematics.forward(
+                [float(x) for x in lengths if x is not None], self._guess
+            )
         except KinematicsError:
             self.fk_failures += 1
             return
@@ -324,7 +329,7 @@ class FoxgloveScene:
 
     # --- output ------------------------------------------------------------------------------
     def messages(
-        self, ns: int, pose: np.ndarray, desired: Sequence[float] | None
+        self, ns: int, pose: np.ndarray, desired: ArrayLike | None
     ) -> tuple[list[FrameTransform], SceneUpdate]:
         """The transforms and the scene update of one sample at ``ns`` (log time, ns)."""
         q = quaternion(pose[3:])
