@@ -22,7 +22,7 @@ from hil.cli.common import (
     _profile,
     _realtime_options,
 )
-from hil.errors import RunError
+from hil.errors import ConfigError, RunError
 
 
 def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -50,11 +50,35 @@ def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -
     )
     _add_loop_arguments(parser)
     _add_arm_argument(parser)
+    _add_foxglove_argument(parser)
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress and no summary table: only the report"
+    )
+
+
+def _add_foxglove_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        default=None,
+        help="serve the log's channels live over Foxglove's WebSocket protocol (loopback "
+        "unless HOST is given; e.g. 8765: open ws://127.0.0.1:8765 in Foxglove)",
+    )
+
+
+def _foxglove_endpoint(args: argparse.Namespace) -> tuple[str, int] | None:
+    """``--foxglove`` checked before anything is created (None without the option)."""
+    if args.foxglove is None:
+        return None
+    from hil.logs.foxglove_live import parse_endpoint
+
+    return parse_endpoint(args.foxglove)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     from hil.runs.demo import run_demo
 
+    endpoint = _foxglove_endpoint(args)
     out_dir = _check_output_dir(args.out)
     options = _realtime_options(args)
     cfg = _loop_config(args)
@@ -65,6 +89,8 @@ def _run_demo(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         realtime=options if args.realtime else None,  # type: ignore[arg-type]
         emulator=args.emulator,
+        live=endpoint,
+        quiet=args.quiet,
     )
     if not out["outcome"].ok:
         written = f" (written: results.json with the trip, the log, {len(out['figures'])} figures)"
@@ -95,6 +121,7 @@ def _add_run(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     _add_process_arguments(parser)
     _add_record_argument(parser)
     _add_arm_argument(parser)
+    _add_foxglove_argument(parser)
 
 
 def _print_stats(stats: object, path: str | None) -> None:
@@ -138,6 +165,12 @@ def _run_run(args: argparse.Namespace) -> int:
     from hil.runs.outcome import run_outcome
     from hil.runs.processes import LockstepTimeoutError, run_controller
 
+    endpoint = _foxglove_endpoint(args)
+    if endpoint is not None and not args.record:
+        raise ConfigError(
+            f"--foxglove {args.foxglove}: serves the recording as it is written; give --record "
+            "FILE.mcap too"
+        )
     _check_process_outputs(args)
     options = _realtime_options(args)
     cfg = _recording_config(args)
@@ -151,6 +184,7 @@ def _run_run(args: argparse.Namespace) -> int:
             timeout_s=args.timeout_s,
             realtime=args.realtime,
             options=options,  # type: ignore[arg-type]
+            live=endpoint,
         )
     except LockstepTimeoutError as exc:
         raise _alone_on_virtual(args, exc) from exc

@@ -38,7 +38,11 @@ from typing import Any
 import can
 import numpy as np
 
+from hil.controllers.base import LegUnit
 from hil.errors import RunError
+from hil.logs.foxglove_live import serve
+from hil.logs.foxglove_scene import FoxgloveScene, TrajectoryPose
+from hil.logs.leg_signals import LegSignals
 from hil.logs.record import McapRecorder, record_truth
 from hil.logs.runlog import RUNLOG_MAX_ROWS, RunLog
 from hil.node.trajectory import WorkspaceTrajectory
@@ -203,11 +207,18 @@ def run_lockstep(
     *,
     progress: Callable[[int], None] | None = None,
     injector: Injector | None = None,
+    live: Any = None,
 ) -> RunResult:
     """Run the closed loop in lock-step for ``cfg.duration_s``; returns the log and the frames.
 
     ``injector(cycle)`` (tests, fault injection) returns frames that a foreign node sends on
-    the bus right after SYNC ``cycle``, from a bus of its own.
+    the bus right after SYNC ``cycle``, from a bus of its own. ``live``: a
+    :class:`hil.logs.foxglove_live.FoxgloveLive`, or the ``(host, port)`` to start one on, that
+    serves the recording's channels as they are written (needs ``cfg.record_path``).
+
+    The recording carries the platform for Foxglove's 3D panel (:mod:`hil.logs.foxglove_scene`):
+    sampled from the truth it records (the plant's pose at each SYNC, the run log's source too),
+    the drive states of the feedback frames, and the desired pose at the controller's step.
     """
     setup = prepare(cfg)
     profile, protocol, params = setup.profile, setup.protocol, setup.params
@@ -221,17 +232,30 @@ def run_lockstep(
         logger.on_truth(cycle, t_s, p, f_applied)
         if recorder is not None:
             record_truth(recorder, t_s, p)
+            legs.now_s = t_s
 
     on_command = logger.on_command
 
     recorder = None
     if cfg.record_path is not None:
         dbc_text = Path(protocol.source).read_text(encoding="utf-8")
+        server, owned = serve(live)  # before the file: a port in use is a usage error
         recorder = McapRecorder(
             cfg.record_path,
             metadata=run_metadata(cfg, profile, params.source, dbc_text, mode="lock-step"),
             dbc_text=dbc_text,
+            live=server,
+            own_live=owned,
         )
+        desired = TrajectoryPose(setup.workspace, setup.desired.times)
+        FoxgloveScene(plant.params, desired=desired).attach(recorder)
+        legs = LegSignals(recorder)
+
+        def on_command(cycle: int, step: int, leg: int, f: float, unit: LegUnit) -> None:
+            logger.on_command(cycle, step, leg, f, unit)
+            desired.step = step
+            legs.on_command(cycle, step, leg, f, unit)
+
     buses: list[can.BusABC] = []
     try:
         controller = make_controller(setup, cfg, on_command=on_command)
