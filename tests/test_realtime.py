@@ -307,25 +307,25 @@ def test_the_cpu_latency_request_is_written_held_and_refused_in_one_line(
 ) -> None:
     import struct
 
-    import hil.runs.realtime as realtime
+    import hil.runs.rt_process as rt_process
 
-    monkeypatch.setattr(realtime, "_qos_fds", [])
-    monkeypatch.setattr(realtime, "CPU_DMA_LATENCY", str(tmp_path / "missing" / "qos"))
+    monkeypatch.setattr(rt_process, "_qos_fds", [])
+    monkeypatch.setattr(rt_process, "CPU_DMA_LATENCY", str(tmp_path / "missing" / "qos"))
     said: list[str] = []
     applied = prepare_process(RealtimeOptions(cpu_latency=True), said.append)
-    assert applied["cpu_latency_us"] is None and realtime._qos_fds == []
+    assert applied["cpu_latency_us"] is None and rt_process._qos_fds == []
     assert len(said) == 1 and "\n" not in said[0] and "qos" in said[0]
     device = tmp_path / "qos"  # a file stands for the device: what is written, and kept open
     device.write_bytes(b"")
-    monkeypatch.setattr(realtime, "CPU_DMA_LATENCY", str(device))
+    monkeypatch.setattr(rt_process, "CPU_DMA_LATENCY", str(device))
     applied = prepare_process(RealtimeOptions(cpu_latency=True), said.append)
     try:
         assert applied["cpu_latency_us"] == 0 and len(said) == 1
         assert device.read_bytes() == struct.pack("i", 0)
-        assert len(realtime._qos_fds) == 1
-        os.fstat(realtime._qos_fds[0])  # still open: closing it would drop the request
+        assert len(rt_process._qos_fds) == 1
+        os.fstat(rt_process._qos_fds[0])  # still open: closing it would drop the request
     finally:
-        for fd in realtime._qos_fds:
+        for fd in rt_process._qos_fds:
             os.close(fd)
 
 

@@ -347,6 +347,7 @@ def _run_controller_loop(
                     probe=probe,
                     recorder=deferred,
                     gc_control=GcControl(opts.gc_control),
+                    watch=opts.watch,
                 )
             else:
                 stats.extra["realtime"] = realtime_master(
@@ -357,6 +358,7 @@ def _run_controller_loop(
                     probe=probe,
                     recorder=deferred,
                     gc_control=GcControl(opts.gc_control),
+                    watch=opts.watch,
                 )
             if killed is None:
                 node.stop_network()
