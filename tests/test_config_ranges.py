@@ -35,7 +35,7 @@ from hil.protocol.profiles import RANGES as PROFILE_RANGES
 from hil.protocol.profiles import load_profile, profile_from_dict, shipped_profile_names
 from hil.runs.run_config import FIELDS as RUN_FIELDS
 from hil.schema import Field, validate
-from plant_emulator.faults import _PLAN, _SCHEMAS, FaultPlan
+from plant_emulator.faults import KIND_SCHEMAS, PLAN_SCHEMA, FaultPlan
 from plant_emulator.plant import Plant
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -313,7 +313,7 @@ _FAULT_BASE: dict[str, dict[str, Any]] = {
 _FAULT_CASES = [
     (kind, key, case, value, says)
     for kind, base in _FAULT_BASE.items()
-    for key, spec in _SCHEMAS[kind].items()
+    for key, spec in KIND_SCHEMAS[kind].items()
     if spec.kind in (int, float) and key != "leg"
     for case, value, says in _bad_values(spec)
 ]
@@ -335,7 +335,7 @@ def test_fault_numbers(
     _assert_refusal(str(info.value), f"faults.fault[0].{key}", value, says)
 
 
-@pytest.mark.parametrize("case", _bad_values(_PLAN["seed"]), ids=lambda c: c[0])
+@pytest.mark.parametrize("case", _bad_values(PLAN_SCHEMA["seed"]), ids=lambda c: c[0])
 def test_the_fault_seed(case: tuple[str, object, tuple[str, ...]]) -> None:
     _, value, says = case
     with pytest.raises(ConfigError) as info:
@@ -351,7 +351,7 @@ def test_too_many_faults() -> None:
 
 
 def test_every_fault_number_has_both_bounds() -> None:
-    for kind, schema in _SCHEMAS.items():
+    for kind, schema in KIND_SCHEMAS.items():
         for key, spec in schema.items():
             if spec.kind in (int, float) and key != "leg":  # leg: one of the DBC's legs
                 assert spec.minimum is not None and spec.maximum is not None, (kind, key)
@@ -434,11 +434,11 @@ def test_readme_run_configuration_tables_state_the_code_ranges() -> None:
         assert spec.range in _row(section, key), key
     for key, spec in _numeric_fields(SAFE_STOP_SCHEMA):
         assert spec.range in _row(section, key), key
-    for kind, schema in _SCHEMAS.items():
+    for kind, schema in KIND_SCHEMAS.items():
         for key, spec in schema.items():
             if spec.kind in (int, float) and key != "leg":
                 assert spec.range in _row(section, key), (kind, key)
-    assert f"`seed` int {_PLAN['seed'].range}" in section
+    assert f"`seed` int {PLAN_SCHEMA['seed'].range}" in section
     for key, spec in PROFILE_RANGES.items():
         assert spec.range in _row(section, key), key
 
