@@ -9,7 +9,7 @@ default filled in. Nothing is coerced silently except an integer where a float i
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -193,15 +193,56 @@ def fail(name: str, value: object, limit: str) -> ConfigError:
 _fail_default = fail
 
 
+def refuse_unknown_keys(
+    data: Mapping[str, Any], schema: Mapping[str, Any], prefix: str, fail: Fail | None = None
+) -> None:
+    """A key of ``data`` that ``schema`` does not have is refused, naming the allowed ones."""
+    fail = _fail_default if fail is None else fail
+    for key in data:
+        if key not in schema:
+            allowed = ", ".join(sorted(schema))
+            raise fail(f"{prefix}{key}", data[key], f"is not a known key (allowed: {allowed})")
+
+
+def walk_tables(
+    data: Mapping[str, Any],
+    schema: Mapping[str, Any],
+    prefix: str,
+    *,
+    leaf: Callable[[str, Any, Any], None],
+    fail: Fail,
+    missing: Callable[[str], Exception],
+    optional: Collection[str] = (),
+) -> None:
+    """The walk of a nested table against a nested schema of *kinds* (the platform file's and
+    the profiles' schemas, whose leaves are types or shapes rather than :class:`Field` s):
+    unknown keys refused, a missing key refused with ``missing(field)`` unless its dotted name
+    is in ``optional``, a sub-table that is not a table refused, and every leaf value handed
+    to ``leaf(field, kind, value)``, which owns the type checks and their messages."""
+    refuse_unknown_keys(data, schema, prefix, fail)
+    for key, kind in schema.items():
+        field = f"{prefix}{key}"
+        if key not in data:
+            if field in optional:
+                continue
+            raise missing(field)
+        value = data[key]
+        if isinstance(kind, dict):
+            if not isinstance(value, dict):
+                raise fail(field, value, "must be a table")
+            walk_tables(
+                value, kind, field + ".", leaf=leaf, fail=fail, missing=missing, optional=optional
+            )
+        else:
+            leaf(field, kind, value)
+
+
 def validate(data: Mapping[str, Any] | None, schema: Schema, prefix: str = "") -> dict[str, Any]:
     """Check ``data`` against ``schema``; returns the values with defaults filled in."""
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise fail(prefix.rstrip(".") or "<root>", data, "must be a table")
-    for key in data:
-        if key not in schema:
-            allowed = ", ".join(sorted(schema))
-            raise fail(f"{prefix}{key}", data[key], f"is not a known key (allowed: {allowed})")
+    refuse_unknown_keys(data, schema, prefix)
     out: dict[str, Any] = {}
     for key, spec in schema.items():
         name = f"{prefix}{key}"

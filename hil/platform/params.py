@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from hil.config_file import read_toml
 from hil.platform.errors import ParameterError
-from hil.schema import Field, as_number, format_number, show
+from hil.schema import Field, as_number, format_number, show, walk_tables
 
 SCHEMA_VERSION = 1
 DEFAULT_PARAMS_NAME = "paper_platform.toml"
@@ -211,36 +211,26 @@ def _elements_in_range(field: str, values: NDArray[Any], key: str | None = None)
             )
 
 
-def _check_types(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> None:
-    for key in data:
-        if key not in schema:
-            allowed = ", ".join(sorted(schema))
-            raise _fail(f"{prefix}{key}", data[key], f"is not a known key (allowed: {allowed})")
-    for key, kind in schema.items():
-        field = f"{prefix}{key}"
-        if key not in data:
-            if field in _OPTIONAL:
-                continue
-            raise ParameterError(f"parameter '{field}': missing (required)")
-        value = data[key]
-        if isinstance(kind, dict):
-            if not isinstance(value, dict):
-                raise _fail(field, value, "must be a table")
-            _check_types(value, kind, field + ".")
-        elif kind is float:
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise _fail(field, value, "must be a number")
-            if as_number(value) is None:
-                raise _fail(field, value, "must be finite")
-        elif kind is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise _fail(field, value, "must be an integer")
-        elif kind is str:
-            if not isinstance(value, str):
-                raise _fail(field, value, "must be a string")
-        else:
-            shape = {"vec3": (3,), "vec6": (6,), "mat3": (3, 3), "joints": (6, 3)}[kind]
-            _array(field, value, shape)
+def _check_value(field: str, kind: Any, value: Any) -> None:
+    """One value of the platform file against its kind (a type, or an array's shape name)."""
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(field, value, "must be a number")
+        if as_number(value) is None:
+            raise _fail(field, value, "must be finite")
+    elif kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(field, value, "must be an integer")
+    elif kind is str:
+        if not isinstance(value, str):
+            raise _fail(field, value, "must be a string")
+    else:
+        shape = {"vec3": (3,), "vec6": (6,), "mat3": (3, 3), "joints": (6, 3)}[kind]
+        _array(field, value, shape)
+
+
+def _missing(field: str) -> ParameterError:
+    return ParameterError(f"parameter '{field}': missing (required)")
 
 
 def _array(field: str, value: object, shape: tuple[int, ...]) -> FloatArray:
@@ -300,7 +290,9 @@ def params_from_dict(data: dict[str, Any], source: str = "<memory>") -> Platform
     """Validate a parsed parameter table and build :class:`PlatformParams`."""
     from hil.platform.kinematics import leg_lengths  # local: kinematics imports params types
 
-    _check_types(data, _SCHEMA, "")
+    walk_tables(
+        data, _SCHEMA, "", leaf=_check_value, fail=_fail, missing=_missing, optional=_OPTIONAL
+    )
     if data["schema_version"] != SCHEMA_VERSION:
         raise _fail("schema_version", data["schema_version"], f"must be {SCHEMA_VERSION}")
     gravity = _array("environment.gravity_m_s2", data["environment"]["gravity_m_s2"], (3,))

@@ -34,7 +34,7 @@ from typing import Any
 
 from hil.config_file import read_toml
 from hil.errors import ConfigError
-from hil.schema import Field, as_number, show
+from hil.schema import Field, as_number, show, walk_tables
 
 SCHEMA_VERSION = 1
 MIN_NOMINAL_BITRATE_BIT_S = 10_000.0  # the slowest rate CAN controllers commonly support
@@ -151,41 +151,33 @@ def _check_bitrates(fd: bool, bitrate: float, data_bitrate: float) -> None:
         _number("bus.data_bitrate_bit_s", data_bitrate)
 
 
-def _check_keys(data: dict[str, Any], schema: dict[str, Any], prefix: str) -> None:
-    for key in data:
-        if key not in schema:
-            allowed = ", ".join(sorted(schema))
-            raise _fail(f"{prefix}{key}", data[key], f"is not a known key (allowed: {allowed})")
-    for key, kind in schema.items():
-        field = f"{prefix}{key}"
-        if key not in data:
-            if field in _OPTIONAL:
-                continue
-            raise ConfigError(f"profile field '{field}': missing (required)")
-        value = data[key]
-        if isinstance(kind, dict):
-            if not isinstance(value, dict):
-                raise _fail(field, value, "must be a table")
-            _check_keys(value, kind, field + ".")
-        elif kind is float:
-            _number(field, value)
-        elif kind is bool or kind is str or kind is int:
-            if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-                raise _fail(field, value, f"must be of type {kind.__name__}")
-        elif kind is list and (
-            not isinstance(value, list)
-            or not value
-            or len(value) > MAX_MESSAGES
-            or not all(isinstance(v, str) for v in value)
-        ):
-            raise _fail(
-                field, value, f"must be a non-empty list of at most {MAX_MESSAGES} message names"
-            )
+def _check_value(field: str, kind: Any, value: Any) -> None:
+    """One value of a profile against its type."""
+    if kind is float:
+        _number(field, value)
+    elif kind is bool or kind is str or kind is int:
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise _fail(field, value, f"must be of type {kind.__name__}")
+    elif kind is list and (
+        not isinstance(value, list)
+        or not value
+        or len(value) > MAX_MESSAGES
+        or not all(isinstance(v, str) for v in value)
+    ):
+        raise _fail(
+            field, value, f"must be a non-empty list of at most {MAX_MESSAGES} message names"
+        )
+
+
+def _missing(field: str) -> ConfigError:
+    return ConfigError(f"profile field '{field}': missing (required)")
 
 
 def profile_from_dict(data: dict[str, Any], source: str = "<memory>") -> Profile:
     """Validate a parsed profile table and build :class:`Profile`."""
-    _check_keys(data, _SCHEMA, "")
+    walk_tables(
+        data, _SCHEMA, "", leaf=_check_value, fail=_fail, missing=_missing, optional=_OPTIONAL
+    )
     if data["schema_version"] != SCHEMA_VERSION:
         raise _fail("schema_version", data["schema_version"], f"must be {SCHEMA_VERSION}")
     bus = data["bus"]
