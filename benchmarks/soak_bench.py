@@ -42,9 +42,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
-import os
-import resource
-import sys
+import statistics
 import threading
 import time
 import uuid
@@ -52,105 +50,22 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any
 
+from benchmarks.soak_probes import (
+    MINUTE_S,
+    CycleClock,
+    GcPauses,
+    Reference,
+    cpu_s,
+    cycle_histogram,
+    pair,
+    rss_mb,
+)
+from benchmarks.soak_realtime import Watch
 from hil.controllers.base import LegUnit
 from hil.runs.lockstep import BusConfig, LoopConfig, prepare
-from hil.runs.processes import ProcessStats, run_controller, serve_emulator
-from hil.runs.realtime import RealtimeOptions, prepare_process, realtime_summary, warm_up
+from hil.runs.processes import run_controller, serve_emulator
+from hil.runs.realtime import realtime_summary
 from hil.runs.rt_stats import Histogram
-
-_PAGE = os.sysconf("SC_PAGE_SIZE")
-MINUTE_S = 60.0
-
-
-def rss_mb() -> float:
-    """Resident set size of this process (MB)."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * _PAGE / 1e6
-
-
-def cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-class CycleClock:
-    """The controller's per-command hook: counts the trajectory's cycles and, in lock-step
-    (``timed``), the wall time from one cycle's last command to the next one's (a cycle's
-    whole cost: the SYNC, the drives, the plant, the six units' law and frames)."""
-
-    def __init__(self, *, timed: bool = True) -> None:
-        self.cycles = 0
-        self.timed = timed
-        self.slice = self.histogram()
-        self._last: float | None = None
-
-    @staticmethod
-    def histogram() -> Histogram:
-        return Histogram(bin_us=5.0, max_us=20_000.0)
-
-    def __call__(self, cycle: int, step: int, leg: int, force_n: float, unit: LegUnit) -> None:
-        if leg != 6:
-            return
-        self.cycles += 1
-        if not self.timed:
-            return
-        now = time.perf_counter()
-        if self._last is not None:
-            self.slice.add((now - self._last) * 1e6)
-        self._last = now
-
-    def take(self) -> Histogram:
-        """The slice's histogram, and a fresh one for the next slice."""
-        got, self.slice = self.slice, self.histogram()
-        return got
-
-
-class GcPauses:
-    """Every collection's pause (``gc.callbacks``, in the thread that collects), in O(1) per
-    collection: a histogram of the first minute, a ring of six 10 s histograms (the last
-    minute, allocated at the start), the current slice's count and maximum."""
-
-    def __init__(self, slice_s: float = 10.0) -> None:
-        self.slice_s = slice_s
-        self.t0 = time.monotonic()
-        self.first = Histogram(bin_us=5.0, max_us=200_000.0)
-        parts = max(1, round(MINUTE_S / slice_s))
-        self._ring = [Histogram(bin_us=5.0, max_us=200_000.0) for _ in range(parts)]
-        self._epochs = [-1] * parts
-        self.n = 0
-        self.max_us = 0.0
-        self._started = 0.0
-
-    def __call__(self, phase: str, info: dict[str, Any]) -> None:
-        now = time.perf_counter()
-        if phase == "start":
-            self._started = now
-            return
-        pause = (now - self._started) * 1e6
-        t = time.monotonic() - self.t0
-        if t <= MINUTE_S:
-            self.first.add(pause)
-        epoch = int(t // self.slice_s)
-        slot = epoch % len(self._ring)
-        if self._epochs[slot] != epoch:  # a new slice replaces the oldest
-            self._ring[slot] = Histogram(bin_us=5.0, max_us=200_000.0)
-            self._epochs[slot] = epoch
-        self._ring[slot].add(pause)
-        self.n += 1
-        self.max_us = max(self.max_us, pause)
-
-    def take(self) -> tuple[int, float]:
-        """The slice's count and maximum pause (us), reset for the next slice."""
-        got = (self.n, self.max_us)
-        self.n, self.max_us = 0, 0.0
-        return got
-
-    def last(self) -> Histogram:
-        """The last minute (the ring's slices, merged)."""
-        out = Histogram(bin_us=5.0, max_us=200_000.0)
-        for part in self._ring:
-            out.merge(part)
-        return out
 
 
 @dataclass
@@ -159,31 +74,35 @@ class Sample:
     rss_mb: float
     cycles: int
     cpu_us_per_cycle: float
-    wall: dict[str, float] | None
-    gc: tuple[int, float]
+    wall: dict[str, float] | None  # the long run's wall per cycle in the slice
+    ref: dict[str, float] | None  # the reference's, in the same slice
+    gc: tuple[list[int], float]  # collections by generation, longest pause
+    tracked: int  # objects the collector tracks (lock-step: at the slice's last burst)
+    ratios: dict[str, list[float]]  # per burst: the run's cycles around it over the burst's
 
 
 class Sampler(threading.Thread):
     """Every ``period_s``: RSS, cycles, CPU per cycle, GC pauses and (lock-step) the slice's
-    wall per cycle, printed. Keeps (time, RSS) per sample, the first minute's wall histogram
-    and a ring of the last minute's slices, allocated in full at the start (so that the
-    bench's own memory does not grow in the first minute either). In a realtime run it reads
-    counters only: any Python work of its own would hold the GIL against the loop."""
+    wall per cycle of the run and of the reference, printed; (realtime) the master's counters
+    of the slice (:class:`benchmarks.soak_realtime.Watch`) and, every minute, the minute's
+    verdict. Keeps one small record per sample and the first minute's histograms. In a
+    realtime run it reads counters only: any Python work of its own would hold the GIL
+    against the loop."""
 
-    def __init__(self, clock: CycleClock, pauses: GcPauses, period_s: float) -> None:
+    def __init__(
+        self, clock: CycleClock, pauses: GcPauses, period_s: float, watch: Watch | None
+    ) -> None:
         super().__init__(name="soak-sampler", daemon=True)
-        self.clock, self.pauses, self.period_s = clock, pauses, period_s
-        self.points: list[tuple[float, float]] = []  # (t_s, RSS MB)
-        self.p50s: list[tuple[float, float]] = []  # (t_s, the slice's wall per cycle p50)
-        self.first = CycleClock.histogram()
+        self.clock, self.pauses, self.period_s, self.watch = clock, pauses, period_s, watch
+        self.samples: list[Sample] = []
+        self.first = cycle_histogram()
         ring = max(1, round(MINUTE_S / period_s))
-        self.last: deque[Histogram] = deque(
-            (CycleClock.histogram() for _ in range(ring)), maxlen=ring
-        )
+        self.last: deque[Histogram] = deque((cycle_histogram() for _ in range(ring)), maxlen=ring)
         self.cpu_first: list[float] = [0.0, 0.0]  # CPU s, cycles of the first minute
-        self.cpu_last: deque[tuple[float, int]] = deque([(0.0, 0)] * ring, maxlen=ring)
+        self.cpu_last: list[tuple[float, int]] = []
         self._halt = threading.Event()
         self.t0 = time.monotonic()
+        self._minute = 1
 
     def run(self) -> None:
         cycles, cpu = self.clock.cycles, cpu_s()
@@ -194,45 +113,64 @@ class Sampler(threading.Thread):
         cycles, cpu = self.clock.cycles, cpu_s()
         t = time.monotonic() - self.t0
         n = cycles - cycles0
-        wall = None
+        wall = ref = None
+        ratios: dict[str, list[float]] = {"p50": [], "p99": []}
         if self.clock.timed:
-            hist = self.clock.take()
-            wall = hist.summary()
-            if wall["n"]:
-                self.p50s.append((t, wall["p50"]))
+            hist, refs, ratios = self.clock.take()
+            wall, ref = hist.summary(), refs.summary()
             if t <= MINUTE_S + 1e-6:
                 self.first.merge(hist)
             self.last.append(hist)
         s = Sample(
-            t, rss_mb(), n, (cpu - cpu0) / n * 1e6 if n else math.nan, wall, self.pauses.take()
+            t,
+            rss_mb(),
+            n,
+            (cpu - cpu0) / n * 1e6 if n else math.nan,
+            wall,
+            ref,
+            self.pauses.take(),
+            self.clock.tracked,
+            ratios,
         )
-        self.points.append((s.t_s, s.rss_mb))
+        self.samples.append(s)
         if t <= MINUTE_S + 1e-6:
             self.cpu_first[0] += cpu - cpu0
             self.cpu_first[1] += n
-        self.cpu_last.append((cpu - cpu0, n))
-        print(_line(s), flush=True)
+        self.cpu_last = [*self.cpu_last[-(round(MINUTE_S / self.period_s) - 1) :], (cpu - cpu0, n)]
+        line = _line(s)
+        if self.watch is not None:
+            line += self.watch.sample()
+        print(line, flush=True)
+        if self.watch is not None and t >= self._minute * MINUTE_S - 1e-6:
+            print(self.watch.close_minute(self._minute, running=True), flush=True)
+            self._minute += 1
         return cycles, cpu
 
     def stop(self) -> None:
         self._halt.set()
         self.join()
+        if self.watch is not None:
+            print(f"t {time.monotonic() - self.t0:6.0f} s  (the end){self.watch.sample()}")
+            if self.watch.minute.cycles:
+                print(self.watch.close_minute(self._minute, running=False), flush=True)
 
 
 def _line(s: Sample) -> str:
-    w = s.wall
+    w, r = s.wall, s.ref
     wall = ""
     if w is not None:
-        wall = (
-            f"  wall/cycle p50/p99/max {w['p50']:5.0f}/{w['p99']:5.0f}/{w['max']:6.0f} us"
-            if w["n"]
-            else "  wall/cycle -"
-        )
+        wall = f"  wall/cycle p50/p99 {w['p50']:5.0f}/{w['p99']:5.0f} us" if w["n"] else "  wall -"
+        if r is not None and r["n"] and s.ratios["p50"]:
+            wall += (
+                f", reference {r['p50']:5.0f}/{r['p99']:5.0f} us, ratio "
+                f"{statistics.median(s.ratios['p50']):.3f}/{statistics.median(s.ratios['p99']):.3f}"
+            )
     n, longest = s.gc
-    pauses = f"GC {n:4d} pauses, max {longest:6.0f} us" if n else "GC    0 pauses"
+    pauses = f"GC {'/'.join(map(str, n))} (gen 0/1/2), max {longest:6.0f} us"
+    tracked = f"  {s.tracked} tracked" if w is not None else ""
     return (
         f"t {s.t_s:6.0f} s  RSS {s.rss_mb:7.1f} MB  {s.cycles:6d} cycles  "
-        f"CPU {s.cpu_us_per_cycle:6.0f} us/cycle{wall}  {pauses}"
+        f"CPU {s.cpu_us_per_cycle:5.0f} us/cycle{wall}  {pauses}{tracked}"
     )
 
 
@@ -247,36 +185,6 @@ def slope_mb_per_hour(points: list[tuple[float, float]], after_s: float = 0.0) -
     mr = sum(r for _, r in pts) / n
     den = sum((t - mt) ** 2 for t, _ in pts)
     return sum((t - mt) * (r - mr) for t, r in pts) / den * 3600.0 if den else math.nan
-
-
-def _pair(
-    cfg: LoopConfig, hook: CycleClock, realtime: bool, rt_priority: int | None = None
-) -> tuple[ProcessStats, Any]:
-    """Controller (SYNC master, six legs) here, the emulator in a thread, on one channel."""
-    cfg = replace(cfg, bus=BusConfig("virtual", f"soak-{uuid.uuid4().hex[:12]}"))
-    opts = RealtimeOptions(rt_priority=rt_priority)
-    inner = opts
-    if realtime:
-        prepare_process(opts, lambda line: print(line, file=sys.stderr))
-        warm_up(cfg)
-        inner = replace(opts, warm_up=False, rt_priority=None)  # applied to the process
-    emulator: list[Any] = []
-
-    def emulate() -> None:
-        try:
-            emulator.append(serve_emulator(cfg, realtime=realtime, options=inner, timeout_s=20.0))
-        except BaseException as exc:  # reported by the caller
-            emulator.append(exc)
-
-    thread = threading.Thread(target=emulate, name="emulator", daemon=True)
-    thread.start()
-    try:
-        ctl = run_controller(
-            cfg, realtime=realtime, options=inner, on_command=hook, timeout_s=20.0, say=print
-        )
-    finally:
-        thread.join(30.0)
-    return ctl, emulator[0] if emulator else None
 
 
 class _Stopwatch(CycleClock):
@@ -298,9 +206,9 @@ class _Stopwatch(CycleClock):
 def _calibrate(controller: str) -> float:
     """Wall seconds per lock-step cycle of the pair (a 10 s run after a short warm one); on
     a shared machine the rate moves with the load, so the run takes *about* the minutes."""
-    _pair(LoopConfig(controller=controller, duration_s=0.3), CycleClock(), False)
+    pair(LoopConfig(controller=controller, duration_s=0.3), CycleClock(), False)
     watch = _Stopwatch()
-    _pair(LoopConfig(controller=controller, duration_s=10.0), watch, False)
+    pair(LoopConfig(controller=controller, duration_s=10.0), watch, False)
     if watch.first is None or watch.cycles < 2:
         return 0.001
     return (watch.last - watch.first) / (watch.cycles - 1)
@@ -316,13 +224,6 @@ def _compare(label: str, first: dict[str, float], last: dict[str, float]) -> str
         f"{last['p50']:.0f}/{last['p99']:.0f} us (p50 {_pct(first['p50'], last['p50'])}, "
         f"p99 {_pct(first['p99'], last['p99'])})"
     )
-
-
-def _merged(ring: deque[Histogram]) -> Histogram:
-    out = CycleClock.histogram()
-    for part in ring:
-        out.merge(part)
-    return out
 
 
 def _lengths(lengths: list[float], controller: str) -> None:
@@ -343,90 +244,95 @@ def _lengths(lengths: list[float], controller: str) -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.soak_bench")
-    parser.add_argument("--minutes", type=float, default=10.0)
-    parser.add_argument("--realtime", action="store_true")
-    parser.add_argument("--rate-hz", type=float, default=500.0)
-    parser.add_argument("--controller", default="fafs")
-    parser.add_argument("--rt-priority", type=int, default=None)
-    parser.add_argument("--sample-s", type=float, default=10.0)
-    parser.add_argument("--lengths", default=None, help="e.g. 2,16,40 (s): RSS after each")
-    args = parser.parse_args(argv)
-    if args.lengths:
-        _lengths([float(x) for x in args.lengths.split(",")], args.controller)
-        return
-    wall_s = args.minutes * 60.0
-    if args.realtime:
-        cfg = LoopConfig(controller=args.controller, rate_hz=args.rate_hz, duration_s=wall_s)
-        what = f"realtime at {args.rate_hz:g} Hz for {args.minutes:g} min of trajectory"
-    else:
-        per_cycle = _calibrate(args.controller)
-        cycles = wall_s / per_cycle
-        cfg = LoopConfig(controller=args.controller, duration_s=cycles * 0.001)  # 1 kHz
-        what = (
-            f"lock-step, {per_cycle * 1e6:.0f} us of wall per cycle (calibrated): "
-            f"{cfg.duration_s:.0f} s of trajectory at 1 kHz for about {args.minutes:g} min"
-        )
+STEP = 1.25
+"""A GC step: the last minute's collections per cycle of a generation over this times the
+first minute's (the collector runs on allocation counts: a per-cycle allocation that grew
+shows here, whatever the machine's speed)."""
+TRACKED_STEP = 1.05
+"""... or the objects the collector tracks grown by more than this factor (what a full
+collection walks: its pause grows with them)."""
+
+
+def _minutes(samples: list[Sample]) -> tuple[list[Sample], list[Sample]]:
+    """The samples of the first minute and of the last minute."""
+    end = samples[-1].t_s if samples else 0.0
+    first = [x for x in samples if x.t_s <= MINUTE_S + 1e-6]
+    return first, [x for x in samples if x.t_s > end - MINUTE_S + 1e-6]
+
+
+def _ratio(part: list[Sample], key: str) -> float:
+    """The median over the bursts of ``part`` of the run's figure around a burst over the
+    burst's."""
+    got = [r for x in part for r in x.ratios[key]]
+    return statistics.median(got) if got else math.nan
+
+
+def _ref_p50(part: list[Sample]) -> float:
+    got = [x.ref["p50"] for x in part if x.ref is not None and x.ref["n"]]
+    return statistics.median(got) if got else math.nan
+
+
+def _report_reference(samples: list[Sample], reference: Reference) -> None:
+    first, last = _minutes(samples)
     print(
-        f"soak: {args.controller}, fd-1M-8M, run_controller + serve_emulator (thread), {what}",
-        flush=True,
+        f"reference: a fresh pair, {reference.cycles} cycles a burst every "
+        f"{reference.every_s:g} s ({reference.bursts} bursts); the run's wall per cycle in "
+        f"the {reference.cycles // 2} cycles before a burst and the {reference.cycles // 2} "
+        "after it over the burst's, the median over the minute's bursts:"
     )
-    t = time.perf_counter()
-    prepare(replace(cfg, duration_s=3600.0))
-    print(f"set-up (prepare) of a one-hour run: {(time.perf_counter() - t) * 1e3:.0f} ms")
-    gc.collect()
-    clock, pauses = CycleClock(timed=not args.realtime), GcPauses(args.sample_s)
-    gc.callbacks.append(pauses)
-    sampler = Sampler(clock, pauses, args.sample_s)
-    sampler.start()
-    t = time.perf_counter()
-    try:
-        ctl, emu = _pair(cfg, clock, args.realtime, args.rt_priority)
-    finally:
-        sampler.stop()
-        gc.callbacks.remove(pauses)
-    took = time.perf_counter() - t
-    points = sampler.points
-    print(f"\nran {took / 60:.1f} min, {ctl.cycles} SYNC cycles, {len(points)} samples")
-    if points:
+    for key in ("p50", "p99"):
+        a, b = _ratio(first, key), _ratio(last, key)
         print(
-            f"RSS {points[0][1]:.1f} MB at the first sample, {points[-1][1]:.1f} MB at "
-            f"the last; slope {slope_mb_per_hour(points):+.2f} MB/hour over all samples, "
-            f"{slope_mb_per_hour(points, MINUTE_S):+.2f} MB/hour after the first minute "
-            "(target < 5)"
+            f"  {key} ratio: first minute {a:.3f}, last minute {b:.3f} ({_pct(a, b)}; "
+            "target within 10 %)"
         )
-    last_wall = _merged(sampler.last)
-    cpu_last = sum(c for c, _ in sampler.cpu_last), sum(n for _, n in sampler.cpu_last)
-    cpu_first = sampler.cpu_first
-    if cpu_first[1] and cpu_last[1]:
-        a, b = cpu_first[0] / cpu_first[1] * 1e6, cpu_last[0] / cpu_last[1] * 1e6
-        print(f"CPU per cycle (process): first minute {a:.0f} us, last {b:.0f} us ({_pct(a, b)})")
-    if not args.realtime:
-        print(_compare("wall per cycle", sampler.first.summary(), last_wall.summary()))
-        p50s = sampler.p50s
-        end = p50s[-1][0] if p50s else 0.0
-        early = [p for t, p in p50s if t <= MINUTE_S + 1e-6]
-        late = [p for t, p in p50s if t > end - MINUTE_S]
-        if early and late:
-            print(
-                f"wall per cycle, the best 10 s slice's p50 (the least loaded): first minute "
-                f"{min(early):.0f} us, last minute {min(late):.0f} us "
-                f"({_pct(min(early), min(late))}); trend of the slices' p50 "
-                f"{slope_mb_per_hour(p50s):+.0f} us/hour (range {min(p for _, p in p50s):.0f}-"
-                f"{max(p for _, p in p50s):.0f} us)"
-            )
-    g1, g2 = pauses.first.summary(), pauses.last().summary()
+
+
+def _report_gc(
+    pauses: GcPauses, samples: list[Sample], cycles: tuple[int, int], timed: bool
+) -> None:
+    """By generation: collections per 1000 cycles, pause p50/max, first vs last minute; in
+    lock-step also the pause in reference cycles (the machine's speed out) and a verdict."""
+    first, last = _minutes(samples)
+    scale = (_ref_p50(first), _ref_p50(last)) if timed else (math.nan, math.nan)
+    steps = []
+    for gen, (h1, h2) in enumerate(zip(pauses.first, pauses.last(), strict=True)):
+        g1, g2 = h1.summary(), h2.summary()
+        rate = [g["n"] / n * 1000 if n else math.nan for g, n in ((g1, cycles[0]), (g2, cycles[1]))]
+        line = (
+            f"GC gen {gen}: first minute {g1['n']} ({rate[0]:.2f} per 1000 cycles), p50/max "
+            f"{g1['p50']:.0f}/{g1['max']:.0f} us; last minute {g2['n']} ({rate[1]:.2f}), "
+            f"{g2['p50']:.0f}/{g2['max']:.0f} us"
+        )
+        if timed and g1["n"] and g2["n"]:
+            n1, n2 = g1["p50"] / scale[0], g2["p50"] / scale[1]
+            line += f"; p50 in reference cycles {n1:.2f} -> {n2:.2f} ({_pct(n1, n2)})"
+        if g1["n"] >= 3 and rate[1] > STEP * rate[0]:
+            steps.append(f"gen {gen} collections per cycle")
+        print(line)
+    if timed:
+        t1 = first[-1].tracked if first else 0
+        t2 = samples[-1].tracked if samples else 0
+        if t1 and t2 > TRACKED_STEP * t1:
+            steps.append("objects tracked")
+        print(
+            f"objects the collector tracks: {t1} at the end of the first minute, {t2} at the "
+            f"end ({_pct(t1, t2)}); frozen {gc.get_freeze_count()}; "
+            f"collections during reference bursts (not counted above) {pauses.in_reference}"
+        )
     print(
-        f"GC pauses: first minute {g1['n']} (max {g1['max']:.0f} us, p99 {g1['p99']:.0f}), "
-        f"last minute {g2['n']} (max {g2['max']:.0f} us, p99 {g2['p99']:.0f})"
+        f"GC step (the last minute's collections per cycle over {STEP:g} x the first's, "
+        f"or the tracked objects over {TRACKED_STEP:g} x): "
+        + (", ".join(steps) if steps else "none")
+        + " (pause times are printed, not judged: on a loaded machine they are the load's)"
     )
-    extra = ctl.extra
+
+
+def _report_end(extra: dict[str, Any], cycles: int, rate_hz: float) -> None:
     trips = extra.get("monitor_trips") or []
-    rate = args.rate_hz if args.realtime else 1000.0
     print(
-        f"end: phase {extra.get('phase')} at SYNC cycle {ctl.cycles} "
-        f"(minute {ctl.cycles / rate / 60:.1f} of the run), {len(trips)} monitor trips"
+        f"end: phase {extra.get('phase')} at SYNC cycle {cycles} "
+        f"(minute {cycles / rate_hz / 60:.1f} of the run), {len(trips)} monitor trips"
         + (f": {trips[0]}" if trips else "")
     )
     blocks = extra.get("desired_trajectory") or {}
@@ -449,6 +355,109 @@ def main(argv: list[str] | None = None) -> None:
             )
         )
         print(realtime_summary(rt))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.soak_bench")
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--realtime", action="store_true")
+    parser.add_argument("--rate-hz", type=float, default=200.0)
+    parser.add_argument("--controller", default="fafs")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a setting of the law (repeatable), e.g. Kp=1e6 (pid at 200 Hz: Kp=1e6 Kd=2.25e4)",
+    )
+    parser.add_argument("--rt-priority", type=int, default=None)
+    parser.add_argument("--sample-s", type=float, default=10.0)
+    parser.add_argument("--reference-cycles", type=int, default=300)
+    parser.add_argument("--reference-every-s", type=float, default=5.0)
+    parser.add_argument("--no-reference", action="store_true")
+    parser.add_argument("--lengths", default=None, help="e.g. 2,16,40 (s): RSS after each")
+    args = parser.parse_args(argv)
+    if args.lengths:
+        _lengths([float(x) for x in args.lengths.split(",")], args.controller)
+        return
+    wall_s = args.minutes * 60.0
+    reference = None
+    law = {k: float(v) for k, _, v in (item.partition("=") for item in args.set)}
+    if args.realtime:
+        cfg = LoopConfig(
+            controller=args.controller,
+            controller_config=law,
+            rate_hz=args.rate_hz,
+            duration_s=wall_s,
+        )
+        what = f"realtime at {args.rate_hz:g} Hz for {args.minutes:g} min of trajectory"
+    else:
+        per_cycle = _calibrate(args.controller)
+        if not args.no_reference:
+            reference = Reference(args.controller, args.reference_cycles, args.reference_every_s)
+            # the bursts' share of the wall time: cycles and about 0.3 s of start-up each
+            share = (args.reference_cycles * per_cycle + 0.3) / args.reference_every_s
+            wall_s /= 1.0 + share
+        cycles = wall_s / per_cycle
+        cfg = LoopConfig(
+            controller=args.controller, controller_config=law, duration_s=cycles * 0.001
+        )  # 1 kHz
+        what = (
+            f"lock-step, {per_cycle * 1e6:.0f} us of wall per cycle (calibrated): "
+            f"{cfg.duration_s:.0f} s of trajectory at 1 kHz for about {args.minutes:g} min"
+        )
+    print(
+        f"soak: {args.controller}{f' {law}' if law else ''}, fd-1M-8M, "
+        f"run_controller + serve_emulator (thread), {what}",
+        flush=True,
+    )
+    t = time.perf_counter()
+    prepare(replace(cfg, duration_s=3600.0))
+    print(f"set-up (prepare) of a one-hour run: {(time.perf_counter() - t) * 1e3:.0f} ms")
+    gc.collect()
+    clock = CycleClock(timed=not args.realtime, reference=reference)
+    pauses = GcPauses(args.sample_s, clock)
+    watch = Watch() if args.realtime else None
+    gc.callbacks.append(pauses)
+    sampler = Sampler(clock, pauses, args.sample_s, watch)
+    sampler.start()
+    t = time.perf_counter()
+    try:
+        ctl, emu = pair(cfg, clock, args.realtime, args.rt_priority, watch=watch)
+    finally:
+        sampler.stop()
+        gc.callbacks.remove(pauses)
+    took = time.perf_counter() - t
+    samples = sampler.samples
+    points = [(x.t_s, x.rss_mb) for x in samples]
+    print(f"\nran {took / 60:.1f} min, {ctl.cycles} SYNC cycles, {len(points)} samples")
+    if points:
+        print(
+            f"RSS {points[0][1]:.1f} MB at the first sample, {points[-1][1]:.1f} MB at "
+            f"the last; slope {slope_mb_per_hour(points):+.2f} MB/hour over all samples, "
+            f"{slope_mb_per_hour(points, MINUTE_S):+.2f} MB/hour after the first minute "
+            "(target < 5)"
+        )
+    cpu_last = sum(c for c, _ in sampler.cpu_last), sum(n for _, n in sampler.cpu_last)
+    cpu_first = sampler.cpu_first
+    if cpu_first[1] and cpu_last[1]:
+        a, b = cpu_first[0] / cpu_first[1] * 1e6, cpu_last[0] / cpu_last[1] * 1e6
+        print(f"CPU per cycle (process): first minute {a:.0f} us, last {b:.0f} us ({_pct(a, b)})")
+    if not args.realtime:
+        last_wall = cycle_histogram()
+        for part in sampler.last:
+            last_wall.merge(part)
+        print(_compare("wall per cycle", sampler.first.summary(), last_wall.summary()))
+        if reference is not None:
+            _report_reference(samples, reference)
+    first, last = _minutes(samples)
+    cycles = (sum(x.cycles for x in first), sum(x.cycles for x in last))
+    _report_gc(pauses, samples, cycles, reference is not None)
+    _report_end(ctl.extra, ctl.cycles, args.rate_hz if args.realtime else 1000.0)
+    if watch is not None and watch.minutes:
+        print(f"realtime verdict, first minute: {watch.minutes[0]}")
+        if len(watch.minutes) > 1:
+            print(f"realtime verdict, last minute:  {watch.minutes[-1]}")
     if isinstance(emu, BaseException):
         print(f"emulator: {type(emu).__name__}: {emu}")
 

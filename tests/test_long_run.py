@@ -4,7 +4,11 @@ length (objects kept, traced by tracemalloc, not RSS), and the bounded run log a
 from __future__ import annotations
 
 import gc
+import sys
 import tracemalloc
+from collections import Counter
+from types import FrameType
+from typing import Any
 
 import can
 import numpy as np
@@ -57,6 +61,73 @@ def test_memory_of_a_long_lock_step_run_does_not_grow_with_its_length() -> None:
     long = _traced(LONG_S, MARKS)
     assert long[0] - short[0] < UPFRONT_BOUND_B, (short, long)
     assert long[1] - long[0] < GROWTH_BOUND_B, long
+
+
+WINDOW = 128  # cycles: one block of the joint window, so both windows hold the same work
+EVENTS_BOUND = 0.002  # measured: the two windows differ by 0.04 % (60 of 157 000 calls)
+
+
+def _events(marks: tuple[int, ...]) -> list[Counter[str]]:
+    """The interpreter's events while the run is in cycles ``m .. m + WINDOW`` of each mark,
+    in the loop's thread: Python calls and returns (``sys.setprofile``), calls into C, and the
+    lines executed (``sys.settrace``, every frame of the loop's stack included). Counts, not
+    time: the same on a loaded machine."""
+    got: list[Counter[str]] = []
+    now: Counter[str] = Counter()
+
+    def profile(frame: FrameType, event: str, arg: Any) -> None:
+        now[event] += 1
+
+    def trace(frame: FrameType, event: str, arg: Any) -> Any:
+        now["line" if event == "line" else "traced_" + event] += 1
+        return trace
+
+    def stack(tracer: Any) -> None:
+        frame = sys._getframe(2)
+        while frame is not None:
+            frame.f_trace = tracer
+            frame = frame.f_back
+
+    def progress(k: int) -> None:
+        nonlocal now
+        if k in marks:
+            now = Counter()
+            stack(trace)
+            sys.settrace(trace)
+            sys.setprofile(profile)
+        elif k - WINDOW in marks:
+            sys.setprofile(None)
+            sys.settrace(None)
+            stack(None)
+            got.append(now)
+            if len(got) == len(marks):
+                raise _StopError
+
+    tracer, profiler = sys.gettrace(), sys.getprofile()
+    try:
+        with pytest.raises(_StopError):
+            run_lockstep(LoopConfig(duration_s=LONG_S, log_max_rows=LOG_ROWS), progress=progress)
+    finally:
+        sys.settrace(tracer)
+        sys.setprofile(profiler)
+    return got
+
+
+def test_the_work_of_a_cycle_does_not_grow_with_the_run() -> None:
+    """A cycle of an hour's run does the same work at cycle 3560 as at cycle 1000 (128 cycles
+    each, the same phase of the joint window's blocks): as many Python calls, calls into C
+    and lines executed, within 0.2 %. Noise-free where a timing is not (the flat-cost
+    complement of ``make bench-soak``): a list that grew by one entry a cycle and was scanned
+    every cycle would add some 2560 lines (or calls) to each cycle of the second window, 35 %
+    more lines; one entry a block, 20 entries, 0.3 % more at the least."""
+    first, later = _events(MARKS)
+    for event in ("call", "c_call", "line", "return"):
+        assert first[event] > WINDOW, (event, first)
+        assert abs(later[event] - first[event]) <= EVENTS_BOUND * first[event], (
+            event,
+            first[event],
+            later[event],
+        )
 
 
 def _lossy(log_max_rows: int) -> RunResult:
