@@ -3,38 +3,48 @@
 Run: ``make bench-soak`` (``python -m benchmarks.soak_bench``). Options:
 
 * ``--minutes N`` (default 10): how long the run lasts, in wall-clock minutes;
-* ``--realtime``: a wall-clock run instead of lock-step, at ``--rate-hz`` (default 500, the
-  highest rate this machine's demo holds, README "Wall-clock time");
-* ``--controller NAME`` (default fafs): the law (fafs holds the paper's trajectory at 1 kHz and
-  500 Hz; at 250 Hz only pid does, lock-step included);
+* ``--realtime``: a wall-clock run instead of lock-step, at ``--rate-hz`` (default 200: this
+  host does not hold 1 kHz or 500 Hz, README "Wall-clock time"); the laws' gains are the
+  1 kHz ones, so at 200 Hz only pid with ``--set Kp=1e6 --set Kd=2.25e4`` holds the paper's
+  trajectory (at 100 Hz ``Kp=5e5 Kd=1.5e4``), lock-step included;
+* ``--controller NAME`` (default fafs), ``--set KEY=VALUE`` (repeatable): the law, its settings;
 * ``--rt-priority N``: realtime, SCHED_FIFO where the OS permits it;
 * ``--sample-s S`` (default 10): the sampling period;
+* ``--reference-cycles N`` (default 300), ``--reference-every-s S`` (default 5),
+  ``--no-reference``: the lock-step reference bursts (:mod:`benchmarks.soak_probes`);
 * ``--lengths 2,16,40``: instead, the issue's measurement: lock-step runs of these trajectory
   lengths (s) one after the other in this process, the RSS after each (it uses nothing but
   ``run_controller`` and ``serve_emulator``, so it runs on older commits too).
 
 **Lock-step** (default): what ``hil run`` + ``hil emulate`` are, in one process as the issue
-measured it: :func:`hil.runs.processes.run_controller` (the SYNC master and the six leg units, fafs,
-the default FD profile at 1 kHz) and :func:`hil.runs.processes.serve_emulator` in a thread, on a
-fresh python-can virtual channel, with the paper's trajectory held after 5 s for as long as the
-run lasts (the duration is set from a short calibration run so that the run takes about
-``--minutes``). **Realtime**: the same pair in wall-clock time (``--realtime`` of both: the
-master's fixed-rate loop and the drives' own clock, with the default process levers), for
-``--minutes`` of trajectory.
+measured it: :func:`hil.runs.processes.run_controller` (the SYNC master and the six leg units,
+the default FD profile at 1 kHz) and :func:`hil.runs.processes.serve_emulator` in a thread, on
+a fresh python-can virtual channel, with the paper's trajectory held after 5 s for as long as
+the run lasts (the duration is set from a short calibration run so that the run takes about
+``--minutes``). Every 5 s a **reference burst** runs between two of its cycles: a fresh pair
+of the same kind for 300 cycles, timed the same way; the run's wall per cycle in the 150
+cycles before and the 150 after a burst, over the burst's, is a ratio in which the machine's
+speed cancels (:mod:`benchmarks.soak_probes`). **Realtime**: the same pair in wall-clock time
+(``--realtime`` of both: the master's fixed-rate loop and the drives' own clock, with the
+default process levers), for ``--minutes`` of trajectory; the master's own counters are read
+as it runs (:mod:`benchmarks.soak_realtime`).
 
 Every ``--sample-s`` seconds a sampler thread prints: the process's resident memory (RSS, from
 ``/proc/self/statm``; no tracemalloc, which would slow the run several times); the cycles run
-in the slice; the CPU time per cycle of the process (both participants);
-in lock-step the wall time per cycle (SYNC to SYNC of the trajectory, from the controller's
-per-command hook) p50/p99/max; the garbage collector's pauses in the slice (``gc.callbacks``,
-every collection, automatic or the realtime loop's in slack): count and max. At the end: the
+in the slice; the CPU time per cycle of the process (both participants); in lock-step the
+wall time per cycle p50/p99 of the run and of the slice's bursts and the bursts' ratios, and
+the objects the collector tracks; in realtime the master's deadline misses, overruns, late
+wake-ups, SYNC lateness and compute of the slice and the monitor's trips, and every minute
+the minute's verdict; the collector's pauses by generation (``gc.callbacks``). At the end: the
 RSS slope in MB per hour (least squares over the samples, also without the first minute), the
-first-minute against the last-minute per-cycle cost (lock-step: wall per cycle; realtime: the
-controller's compute per cycle from the loop's own statistics, ``compute_minutes_us``) and
-GC pauses, and the run's verdict (its end phase, trips, deadline misses).
+first-minute against the last-minute per-cycle cost (lock-step: wall per cycle, and the
+median of the bursts' ratios; realtime: the controller's compute per cycle from the loop's own
+statistics, ``compute_minutes_us``), the GC figures and whether there is a step, and the
+run's verdict (its end phase, trips, deadline misses; realtime: first and last minute).
 
-The bench keeps a fixed amount of its own: one histogram for the first minute, a ring of
-the last minute's slices, one line per sample.
+The bench keeps a fixed amount of its own per cycle: histograms of the first minute, a ring
+of the last minute's slices, one record per sample (six objects every 10 s: the tracked
+objects' count includes them).
 """
 
 from __future__ import annotations
@@ -98,6 +108,9 @@ class Sampler(threading.Thread):
         self.first = cycle_histogram()
         ring = max(1, round(MINUTE_S / period_s))
         self.last: deque[Histogram] = deque((cycle_histogram() for _ in range(ring)), maxlen=ring)
+        # (around the bursts, the bursts): pooled over the first minute, a ring for the last
+        self.pooled_first = (cycle_histogram(), cycle_histogram())
+        self.pooled_last: deque[tuple[Histogram, Histogram]] = deque(maxlen=ring)
         self.cpu_first: list[float] = [0.0, 0.0]  # CPU s, cycles of the first minute
         self.cpu_last: list[tuple[float, int]] = []
         self._halt = threading.Event()
@@ -116,11 +129,14 @@ class Sampler(threading.Thread):
         wall = ref = None
         ratios: dict[str, list[float]] = {"p50": [], "p99": []}
         if self.clock.timed:
-            hist, refs, ratios = self.clock.take()
+            hist, refs, around, ratios = self.clock.take()
             wall, ref = hist.summary(), refs.summary()
             if t <= MINUTE_S + 1e-6:
                 self.first.merge(hist)
+                self.pooled_first[0].merge(around)
+                self.pooled_first[1].merge(refs)
             self.last.append(hist)
+            self.pooled_last.append((around, refs))
         s = Sample(
             t,
             rss_mb(),
@@ -272,19 +288,30 @@ def _ref_p50(part: list[Sample]) -> float:
     return statistics.median(got) if got else math.nan
 
 
-def _report_reference(samples: list[Sample], reference: Reference) -> None:
+def _report_reference(sampler: Sampler, reference: Reference) -> None:
+    samples = sampler.samples
     first, last = _minutes(samples)
     print(
         f"reference: a fresh pair, {reference.cycles} cycles a burst every "
         f"{reference.every_s:g} s ({reference.bursts} bursts); the run's wall per cycle in "
         f"the {reference.cycles // 2} cycles before a burst and the {reference.cycles // 2} "
-        "after it over the burst's, the median over the minute's bursts:"
+        "after it over the burst's:"
     )
+    around, refs = cycle_histogram(), cycle_histogram()
+    for near, burst in sampler.pooled_last:
+        around.merge(near)
+        refs.merge(burst)
+    pooled = [
+        (sampler.pooled_first[0].summary(), sampler.pooled_first[1].summary()),
+        (around.summary(), refs.summary()),
+    ]
     for key in ("p50", "p99"):
         a, b = _ratio(first, key), _ratio(last, key)
+        pa, pb = (run[key] / ref[key] if ref["n"] else math.nan for run, ref in pooled)
         print(
-            f"  {key} ratio: first minute {a:.3f}, last minute {b:.3f} ({_pct(a, b)}; "
-            "target within 10 %)"
+            f"  {key} ratio, the median over the minute's bursts: first minute {a:.3f}, last "
+            f"minute {b:.3f} ({_pct(a, b)}); the minute's cycles pooled: {pa:.3f}, {pb:.3f} "
+            f"({_pct(pa, pb)}) (target within 10 %)"
         )
 
 
@@ -449,7 +476,7 @@ def main(argv: list[str] | None = None) -> None:
             last_wall.merge(part)
         print(_compare("wall per cycle", sampler.first.summary(), last_wall.summary()))
         if reference is not None:
-            _report_reference(samples, reference)
+            _report_reference(sampler, reference)
     first, last = _minutes(samples)
     cycles = (sum(x.cycles for x in first), sum(x.cycles for x in last))
     _report_gc(pauses, samples, cycles, reference is not None)

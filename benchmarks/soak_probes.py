@@ -73,6 +73,7 @@ class CycleClock:
         self.timed = timed
         self.slice = cycle_histogram()
         self.ref_slice = cycle_histogram()
+        self.around_slice = cycle_histogram()  # the run's cycles around the slice's bursts
         self.reference = reference
         self.in_reference = False  # the GC pauses of a burst are not the long run's
         self.tracked = len(gc.get_objects())
@@ -122,15 +123,19 @@ class CycleClock:
         if len(after) < len(self._before):
             return
         run = self._before + after
+        for us in run:
+            self.around_slice.add(us)
         for key, q in (("p50", 0.5), ("p99", 0.99)):
             self.ratios[key].append(quantile(run, q) / quantile(self._burst, q))
         self._after = None
 
-    def take(self) -> tuple[Histogram, Histogram, dict[str, list[float]]]:
-        """The slice's histograms (the run's, the reference's) and its bursts' ratios (the
-        run's cycles around a burst over the burst's, p50 and p99); fresh ones for the next."""
-        got = self.slice, self.ref_slice, self.ratios
+    def take(self) -> tuple[Histogram, Histogram, Histogram, dict[str, list[float]]]:
+        """The slice's histograms (the run's, the bursts', the run's cycles around the
+        bursts) and its bursts' ratios (the run's cycles around a burst over the burst's, p50
+        and p99); fresh ones for the next slice."""
+        got = self.slice, self.ref_slice, self.around_slice, self.ratios
         self.slice, self.ref_slice = cycle_histogram(), cycle_histogram()
+        self.around_slice = cycle_histogram()
         self.ratios = {"p50": [], "p99": []}
         return got
 
