@@ -2,14 +2,12 @@
 section held (:class:`SummaryChecks`, the base of :class:`hil.logs.log_verify.VerifyingReader`,
 which walks the data section): repeated schemas and channels, the statistics, every chunk,
 metadata and attachment index against the record it points to, the summary offsets against
-their groups, the footer's offsets and CRC. The reader's state and the record heads (opcode,
-length against the file) are here too, shared by both walks."""
+their groups, the footer's offsets and CRC. The walk's state and the record heads (opcode,
+length against the file), shared by both walks, are :class:`hil.logs.mcap_records.RecordWalk`."""
 
 from __future__ import annotations
 
 import zlib
-from collections.abc import Callable
-from typing import TypeVar
 
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -17,7 +15,6 @@ from mcap.records import (
     Channel,
     ChunkIndex,
     Footer,
-    Header,
     MetadataIndex,
     Schema,
     Statistics,
@@ -29,13 +26,10 @@ from hil.logs.mcap_records import (
     MAGIC,
     RECORD_NAMES,
     SUMMARY_SECTION,
-    AttachmentSeen,
-    ChunkSeen,
-    Fields,
     LogDamage,
+    RecordWalk,
     opcode_name,
     parse_attachment_index,
-    parse_body,
     parse_channel,
     parse_chunk_index,
     parse_footer,
@@ -46,87 +40,10 @@ from hil.logs.mcap_records import (
     short_repr,
 )
 
-_R = TypeVar("_R")
 
-
-class SummaryChecks:
-    """The state of a walk over one MCAP file held in ``data``, the record heads, and the
-    checks of the summary section and the footer."""
-
-    def __init__(self, data: bytes) -> None:
-        self.data = data
-        self.size = len(data)
-        self.header: Header | None = None
-        self.warnings: list[str] = []
-        self.schemas: dict[int, Schema] = {}
-        self.channels: dict[int, Channel] = {}
-        self._state: dict[int, list[int]] = {}  # per channel: messages, last log time, sequence
-        self._ours = False
-        self._first_time: int | None = None
-        self._end_time = 0
-        self._chunks: list[ChunkSeen] = []
-        self._metadata: list[tuple[int, int, str]] = []  # offset, length, name
-        self._attachments: list[AttachmentSeen] = []
-
-    @property
-    def counts(self) -> dict[int, int]:
-        """Messages read per channel (channels with none left out)."""
-        return {cid: state[0] for cid, state in self._state.items() if state[0]}
-
-    def _times(self, first: int, last: int) -> None:
-        if self._first_time is None or first < self._first_time:
-            self._first_time = first
-        self._end_time = max(self._end_time, last)
-
-    def _head(self, pos: int, region: str, records: int) -> tuple[int, int]:
-        """Opcode and end of the record at ``pos`` (its length checked against the file)."""
-        size = self.size
-        if pos >= size:
-            raise LogDamage(
-                pos,
-                region,
-                f"the file ends here, after {records} complete records, without "
-                + (
-                    "the rest of the summary and the footer"
-                    if region.startswith("the summary")
-                    else "the DataEnd record, the summary and the footer"
-                )
-                + " (truncated: a crash or a cut copy)",
-            )
-        if pos + HEAD.size > size:
-            raise LogDamage(
-                pos,
-                region,
-                f"the file ends {size - pos} bytes into the opcode and length of a record "
-                "(truncated: a crash or a cut copy)",
-            )
-        opcode, length = HEAD.unpack_from(self.data, pos)
-        if opcode not in RECORD_NAMES:
-            raise LogDamage(
-                pos,
-                region,
-                f"record opcode 0x{opcode:02X}, which no MCAP record has (length field {length})",
-            )
-        end = pos + HEAD.size + length
-        if end > size:
-            raise LogDamage(
-                pos,
-                region,
-                f"a {opcode_name(opcode)} record of {length} bytes, but the file ends "
-                f"{size - pos - HEAD.size} bytes into it (truncated: a crash or a cut copy; "
-                "or its length field is damaged)",
-            )
-        return opcode, end
-
-    @staticmethod
-    def _misplaced(opcode: int, length: int, section: str) -> str:
-        return (
-            f"a {opcode_name(opcode)} record (length {length}), which has no place in the {section}"
-        )
-
-    def _parse(self, parse: Callable[[Fields], _R], pos: int, end: int, region: str) -> _R:
-        """``parse`` (a body reader above) over the body of the record at ``pos``."""
-        return parse_body(self.data, parse, pos, pos + HEAD.size, end, region)
+class SummaryChecks(RecordWalk):
+    """The checks of the summary section and the footer, against what the walk over the data
+    section kept."""
 
     def _summary(self, start: int) -> None:
         """From the end of the DataEnd record: the summary records, the footer, the magic."""

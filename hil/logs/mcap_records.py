@@ -1,7 +1,8 @@
 """The byte level of an MCAP file, for :mod:`hil.logs.log_verify`: the specification's
 constants, :class:`LogDamage` (where a damage is and what was read there), the exact reader of
 a record's fields (:class:`Fields`), one parser per record body (fields in the order of the
-specification), the chunks' decompression, and what the walk keeps of chunks and attachments."""
+specification), the chunks' decompression, what the walk keeps of chunks and attachments, and
+the walk's state and record heads (:class:`RecordWalk`)."""
 
 from __future__ import annotations
 
@@ -352,3 +353,84 @@ def decompress(compression: str, records: bytes, usize: int, pos: int, region: s
 def short_repr(value: object) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+class RecordWalk:
+    """The state of a walk over one MCAP file held in ``data`` (what the data section defined
+    and held, for the summary's checks) and the record heads: an opcode and a length checked
+    against the file, a body parsed exactly."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.size = len(data)
+        self.header: Header | None = None
+        self.warnings: list[str] = []
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self._state: dict[int, list[int]] = {}  # per channel: messages, last log time, sequence
+        self._ours = False
+        self._first_time: int | None = None
+        self._end_time = 0
+        self._chunks: list[ChunkSeen] = []
+        self._metadata: list[tuple[int, int, str]] = []  # offset, length, name
+        self._attachments: list[AttachmentSeen] = []
+
+    @property
+    def counts(self) -> dict[int, int]:
+        """Messages read per channel (channels with none left out)."""
+        return {cid: state[0] for cid, state in self._state.items() if state[0]}
+
+    def _times(self, first: int, last: int) -> None:
+        if self._first_time is None or first < self._first_time:
+            self._first_time = first
+        self._end_time = max(self._end_time, last)
+
+    def _head(self, pos: int, region: str, records: int) -> tuple[int, int]:
+        """Opcode and end of the record at ``pos`` (its length checked against the file)."""
+        size = self.size
+        if pos >= size:
+            raise LogDamage(
+                pos,
+                region,
+                f"the file ends here, after {records} complete records, without "
+                + (
+                    "the rest of the summary and the footer"
+                    if region.startswith("the summary")
+                    else "the DataEnd record, the summary and the footer"
+                )
+                + " (truncated: a crash or a cut copy)",
+            )
+        if pos + HEAD.size > size:
+            raise LogDamage(
+                pos,
+                region,
+                f"the file ends {size - pos} bytes into the opcode and length of a record "
+                "(truncated: a crash or a cut copy)",
+            )
+        opcode, length = HEAD.unpack_from(self.data, pos)
+        if opcode not in RECORD_NAMES:
+            raise LogDamage(
+                pos,
+                region,
+                f"record opcode 0x{opcode:02X}, which no MCAP record has (length field {length})",
+            )
+        end = pos + HEAD.size + length
+        if end > size:
+            raise LogDamage(
+                pos,
+                region,
+                f"a {opcode_name(opcode)} record of {length} bytes, but the file ends "
+                f"{size - pos - HEAD.size} bytes into it (truncated: a crash or a cut copy; "
+                "or its length field is damaged)",
+            )
+        return opcode, end
+
+    @staticmethod
+    def _misplaced(opcode: int, length: int, section: str) -> str:
+        return (
+            f"a {opcode_name(opcode)} record (length {length}), which has no place in the {section}"
+        )
+
+    def _parse(self, parse: Callable[[Fields], _R], pos: int, end: int, region: str) -> _R:
+        """``parse`` (a body reader above) over the body of the record at ``pos``."""
+        return parse_body(self.data, parse, pos, pos + HEAD.size, end, region)
