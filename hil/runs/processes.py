@@ -416,6 +416,7 @@ def _run_controller_loop(
                     probe=probe,
                     recorder=deferred,
                     gc_control=GcControl(opts.gc_control),
+                    watch=opts.watch,
                 )
             else:
                 stats.extra["realtime"] = realtime_master(
@@ -426,6 +427,7 @@ def _run_controller_loop(
                     probe=probe,
                     recorder=deferred,
                     gc_control=GcControl(opts.gc_control),
+                    watch=opts.watch,
                 )
             if killed is None:
                 node.stop_network()
