@@ -160,16 +160,7 @@ class FaultPlan:
         period_s: float,
         protocol: Protocol,
     ) -> None:
-        if not (
-            isinstance(period_s, int | float) and math.isfinite(period_s) and period_s > 0
-        ) or isinstance(period_s, bool):
-            raise fail("period_s", period_s, "must be a finite number > 0")
-        self.faults: tuple[Fault, ...] = tuple(faults)
-        for i, f in enumerate(self.faults):
-            if f.index != i:
-                raise ConfigError(
-                    f"fault plan: fault {f.describe()!r} has index {f.index}, not {i}"
-                )
+        self.faults: tuple[Fault, ...] = _checked_plan(faults, period_s)
         self.seed = seed
         self.period_s = float(period_s)
         self.protocol = protocol
@@ -388,3 +379,16 @@ class FaultPlan:
     def _detach(self, bus: FaultyBus) -> None:
         if bus in self._buses:
             self._buses.remove(bus)
+
+
+def _checked_plan(faults: Iterable[Fault], period_s: object) -> tuple[Fault, ...]:
+    """The plan's faults, refused unless numbered 0, 1, ... in order, with a period > 0."""
+    if not (
+        isinstance(period_s, int | float) and math.isfinite(period_s) and period_s > 0
+    ) or isinstance(period_s, bool):
+        raise fail("period_s", period_s, "must be a finite number > 0")
+    plan = tuple(faults)
+    for i, f in enumerate(plan):
+        if f.index != i:
+            raise ConfigError(f"fault plan: fault {f.describe()!r} has index {f.index}, not {i}")
+    return plan

@@ -182,6 +182,17 @@ class RecordingProcess:
         self._process.start()
         reader.close()
         done_writer.close()
+        self._wait_started()
+        self._fd = self._conn.fileno()
+        with contextlib.suppress(OSError):  # else 64 KiB: more batches wait in our buffer
+            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, PIPE_BYTES)
+        os.set_blocking(self._fd, False)
+        self._pending = bytearray()  # framed batches not yet taken by the pipe
+        self.closed = False
+        self.result: dict[str, Any] = {}
+
+    def _wait_started(self) -> None:
+        """The writer's first word: ready (serving live, or not), or why it could not start."""
         if not self._done.poll(START_TIMEOUT_S):
             self._process.kill()
             raise HilError(f"recording '{self.path}': the writer process did not start")
@@ -191,13 +202,6 @@ class RecordingProcess:
             raise ConfigError(started[len(b"error:") :].decode())
         if started.startswith(b"ready:"):
             print(f"serving Foxglove's WebSocket protocol on {started[6:].decode()}", flush=True)
-        self._fd = self._conn.fileno()
-        with contextlib.suppress(OSError):  # else 64 KiB: more batches wait in our buffer
-            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, PIPE_BYTES)
-        os.set_blocking(self._fd, False)
-        self._pending = bytearray()  # framed batches not yet taken by the pipe
-        self.closed = False
-        self.result: dict[str, Any] = {}
 
     def send(self, batch: bytes | bytearray, *, block: bool = False) -> None:
         """Queue one batch (framed as :class:`multiprocessing.connection.Connection` does)
