@@ -27,6 +27,7 @@ from hil.cli.loop import (
     _run_run,
 )
 from hil.cli.replay import _add_replay, _run_replay
+from hil.cli.sweep import _add_sweep, _run_sweep
 from hil.errors import HilError, LogDamagedError, RunError
 from hil.platform.errors import PlantError
 
@@ -38,6 +39,7 @@ _COMMANDS: dict[str, tuple[_Adder, Callable[[argparse.Namespace], int]]] = {
     "emulate": (_add_emulate, _run_emulate),
     "compare": (_add_compare, _run_compare),
     "replay": (_add_replay, _run_replay),
+    "sweep": (_add_sweep, _run_sweep),
 }
 
 

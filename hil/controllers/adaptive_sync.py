@@ -113,6 +113,7 @@ from hil.controllers.base import (
     LegUnit,
     Measurement,
     build_config,
+    choice,
     gain,
     text,
 )
@@ -153,10 +154,19 @@ class AsConfig:
     lambda_0: float = gain(0.5, maximum=1e3)  # 1/s, forgetting rate
     k_track: float = gain(100.0, NONNEGATIVE, maximum=1e6)  # N s/m, weight of r in the adaptation
     params_path: str = text("")  # the model's parameter file ("": the shipped platform)
+    # "exact": Y with all three bodies; "platform_only": a model mismatch, Y without the leg
+    # bodies (their columns zero: the legs' inertia and weight are left to K_r r and to m_p)
+    model: str = choice("exact", "platform_only")
 
     @property
     def theta_0(self) -> FloatArray:
         return np.array([self.theta_p_0, self.theta_u_0, self.theta_l_0])
+
+    @property
+    def columns(self) -> FloatArray:
+        """Weight of each column of ``Y`` in the law: 1 for the bodies the model has, 0 for
+        those it leaves out (``model = "platform_only"``: the upper and lower leg parts)."""
+        return np.array([1.0, 0.0, 0.0]) if self.model == "platform_only" else np.ones(3)
 
 
 def parse_config(config: Mapping[str, object]) -> AsConfig:
@@ -203,6 +213,7 @@ class AsUnit(LegUnit):
         "_qd_dot",
         "_quiet",
         "_r",
+        "_scale",
         "_seen",
         "_stale_legs",
         "_tau",
@@ -232,6 +243,8 @@ class AsUnit(LegUnit):
         self._model = model  # this unit's own instance (make_units builds one per unit)
         self._force_limit_n = float(force_limit_n)  # the drives saturate the command there
         self._theta0 = config.theta_0
+        # per unit of phi, the columns the model has (model mismatch: the leg bodies' are 0)
+        self._scale = config.theta_0 * config.columns
         self._phi = np.ones(3)  # theta_hat / theta_hat(0)
         self._p = config.p_0 * np.eye(3)
         self._p_inv = np.eye(3) / config.p_0
@@ -333,7 +346,7 @@ class AsUnit(LegUnit):
                 f"leg {i + 1}: {NAME} cannot form the platform state from the leg lengths "
                 f"{np.round(q, 6).tolist()} m: {exc}"
             ) from exc
-        y_c = terms.regressor(nu_r_dot) * self._theta0  # columns per unit of phi
+        y_c = terms.regressor(nu_r_dot) * self._scale  # columns per unit of phi
         tau = y_c @ self._phi + cfg.K_r * r + cfg.K_e * d_eps
         self._pose = pose
         self._terms, self._nu, self._y_c = terms, nu, y_c
@@ -378,7 +391,7 @@ class AsUnit(LegUnit):
         y_p = np.zeros((6, 3))
         if self._terms_prev is not None and self._quiet == 0:
             a = (self._nu - self._nu_prev) / dt
-            y_p = 0.5 * (self._terms_prev.regressor(a) + terms.regressor(a)) * self._theta0
+            y_p = 0.5 * (self._terms_prev.regressor(a) + terms.regressor(a)) * self._scale
             e_pred = y_p @ self._phi - force_prev
         lam = cfg.lambda_0 * max(0.0, 1.0 - self._p_norm / cfg.k_0)
         p_inv = (1.0 - lam * dt) * self._p_inv + dt * (y_p.T @ y_p)
