@@ -16,16 +16,9 @@ from hil.logs.runlog import RunLog
 from hil.node.monitor import LOSSY_BUS
 from hil.platform.errors import ParameterError
 from hil.platform.params import PlatformParams
-from hil.runs.compare import (
-    CONTROLLERS,
-    CompareResult,
-    Run,
-    beyond_markdown,
-    noise_overrides,
-    ordering,
-    payload_overrides,
-    run_compare,
-)
+from hil.runs.case import noise_overrides, payload_overrides
+from hil.runs.compare import CONTROLLERS, CompareResult, Run, run_compare
+from hil.runs.compare_report import beyond_markdown, ordering
 from hil.runs.lockstep import (
     LoopConfig,
     RunResult,
@@ -89,7 +82,7 @@ def test_ordering_and_paper_columns() -> None:
 def test_payload_override_changes_the_plant_not_the_controllers(
     params: PlatformParams,
 ) -> None:
-    overrides = payload_overrides(params)
+    overrides = payload_overrides(params, 0.5)
     cfg = LoopConfig(controller="pid", duration_s=0.05, plant_overrides=overrides)
     setup = prepare(cfg)
     assert setup.params.platform_mass_kg == params.platform_mass_kg  # the controllers' file
@@ -114,7 +107,7 @@ def test_payload_override_changes_the_plant_not_the_controllers(
 
 
 def test_noise_override_and_unknown_keys(params: PlatformParams) -> None:
-    noisy = prepare(LoopConfig(duration_s=0.05, plant_overrides=noise_overrides(params)))
+    noisy = prepare(LoopConfig(duration_s=0.05, plant_overrides=noise_overrides(params, 1)))
     assert noisy.plant_params is not None
     assert noisy.plant_params.drive.position_noise_m == params.drive.position_resolution_m == 1e-6
     assert noisy.plant_params.drive.velocity_noise_m_s == 1e-5

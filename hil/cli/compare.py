@@ -37,7 +37,8 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
         description=(
             "Run fafs, as, ccc and pid on the paper's trajectory in lock-step over the bus and "
             "write results.json, table2.md, report.md, stats.json and Figs. 2-9 to --out; "
-            "with --beyond also DIR/beyond/ (payload, noise, frame loss, control rate). A run "
+            "with --beyond also DIR/beyond/ (payload, noise, frame loss, control rate: a small "
+            "campaign on hil sweep's Dask engine). A run "
             "that stops on a trip is reported with its reason and time and the rest completes; "
             "exit status 1 if a run of the nominal comparison did not end normally."
         ),
@@ -79,6 +80,7 @@ def _add_compare(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]
 
 def _run_compare(args: argparse.Namespace) -> int:
     from hil.runs.compare import default_jobs, run_compare
+    from hil.sweep.beyond import run_beyond
 
     out_dir = _check_output_dir(args.out)
     controllers = [n.strip() for n in args.compare_controllers.split(",") if n.strip()]
@@ -94,7 +96,7 @@ def _run_compare(args: argparse.Namespace) -> int:
         out_dir,
         controllers=controllers,
         configs=configs,
-        beyond=args.beyond,
+        beyond=run_beyond if args.beyond else None,
         plots=not args.no_plots,
         jobs=args.jobs if args.jobs is not None else default_jobs(),
         progress=lambda line: print(f"  ran {line}", flush=True),

@@ -16,6 +16,7 @@ loop only through here (README "Layout").
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import traceback
@@ -59,6 +60,9 @@ class CaseSpec:
     params_path: str | None = None
     table2_from_s: float = 1.0
     monitor: Mapping[str, Any] = field(default_factory=dict)
+    # a configuration to start from (``hil compare --beyond``: its command line's bus, substeps,
+    # run configuration...); the fields above that it has replace its values
+    base: LoopConfig | None = None
 
 
 @dataclass
@@ -71,23 +75,38 @@ class CaseResult:
     outcome: Outcome | None = None
 
 
+def payload_overrides(params: PlatformParams, fraction: float) -> dict[str, Any]:
+    """Plant overrides for a payload of ``fraction`` x the platform mass, distributed like the
+    platform (its inertia scales alike; the centre of mass stays where the top joints are)."""
+    scale = 1.0 + fraction
+    return {
+        "platform.mass_kg": params.platform_mass_kg * scale,
+        "platform.inertia_kg_m2": (np.asarray(params.platform_inertia_kg_m2) * scale).tolist(),
+    }
+
+
+def noise_overrides(params: PlatformParams, seed: int, factor: float = 1.0) -> dict[str, Any]:
+    """Plant overrides: drive noise standard deviation = ``factor`` x the wire resolution."""
+    return {
+        "drive.position_noise_m": factor * params.drive.position_resolution_m,
+        "drive.velocity_noise_m_s": factor * params.drive.velocity_resolution_m_s,
+        "drive.noise_seed": seed,
+    }
+
+
 def plant_overrides(spec: CaseSpec, params: PlatformParams) -> dict[str, Any]:
     """The plant-only parameter changes of a case: payload (platform mass and inertia alike, the
     centre of mass stays put), mismatch of the leg bodies, measurement noise."""
     out: dict[str, Any] = {}
     if spec.payload:
-        scale = 1.0 + spec.payload
-        out["platform.mass_kg"] = params.platform_mass_kg * scale
-        out["platform.inertia_kg_m2"] = (np.asarray(params.platform_inertia_kg_m2) * scale).tolist()
+        out.update(payload_overrides(params, spec.payload))
     if spec.mismatch:
         scale = 1.0 + spec.mismatch
         for part, body in (("lower", params.lower), ("upper", params.upper)):
             out[f"leg.{part}.mass_kg"] = body.mass_kg * scale
             out[f"leg.{part}.inertia_kg_m2"] = (np.asarray(body.inertia_kg_m2) * scale).tolist()
     if spec.noise:
-        out["drive.position_noise_m"] = spec.noise * params.drive.position_resolution_m
-        out["drive.velocity_noise_m_s"] = spec.noise * params.drive.velocity_resolution_m_s
-        out["drive.noise_seed"] = spec.noise_seed
+        out.update(noise_overrides(params, spec.noise_seed, spec.noise))
     return out
 
 
@@ -95,28 +114,39 @@ def loop_config(spec: CaseSpec, *, record_path: Path | None = None) -> LoopConfi
     """The case's lock-step configuration (validated: :class:`LoopConfig` checks itself)."""
     from hil.node.trajectory import load_csv_trajectory
 
-    params = load_params(spec.params_path)
+    base = spec.base
+    params = load_params(base.params_path if base is not None else spec.params_path)
+    monitor = dict(base.monitor if base is not None else spec.monitor)
+    if spec.frame_loss:  # losses are the condition, not a reason to stop
+        monitor = {**monitor, **LOSSY_BUS}
+    case = {
+        "controller": spec.controller,
+        "controller_config": dict(spec.settings),
+        "plant_overrides": plant_overrides(spec, params),
+        "frame_loss": spec.frame_loss,
+        "frame_loss_seed": spec.frame_loss_seed,
+        "monitor": monitor,
+        "record_path": record_path,
+    }
+    if base is not None:
+        return dataclasses.replace(
+            base,
+            **case,
+            rate_hz=spec.rate_hz if spec.rate_hz is not None else base.rate_hz,
+            bus=BusConfig(base.bus.interface, base.bus.channel),  # a fresh virtual channel each
+        )
     trajectory = (
         load_csv_trajectory(spec.trajectory, blend_s=spec.blend_s) if spec.trajectory else None
     )
-    monitor = dict(spec.monitor)
-    if spec.frame_loss:  # losses are the condition, not a reason to stop
-        monitor = {**monitor, **LOSSY_BUS}
     return LoopConfig(
-        controller=spec.controller,
-        controller_config=dict(spec.settings),
+        **case,
         profile=spec.profile,
         rate_hz=spec.rate_hz,
         duration_s=spec.duration_s,
         params_path=spec.params_path,
         blend_s=spec.blend_s,
         bus=BusConfig(),  # a fresh virtual channel of its own
-        record_path=record_path,
         trajectory=trajectory,
-        plant_overrides=plant_overrides(spec, params),
-        frame_loss=spec.frame_loss,
-        frame_loss_seed=spec.frame_loss_seed,
-        monitor=monitor,
         faults=dict(spec.faults) if spec.faults else None,
     )
 
@@ -201,8 +231,10 @@ def run_case_row(spec: CaseSpec) -> dict[str, Any]:
         return row
 
 
-def run_case_full(spec: CaseSpec, record_path: Path | None = None) -> CaseResult:
-    """The workers' task for ``hil compare --beyond``: the row, the log and the statistics."""
+def run_case_full(job: tuple[CaseSpec, Path | None]) -> CaseResult:
+    """The workers' task for ``hil compare --beyond``: ``(spec, record_path)`` -> the row, the
+    log, the statistics and the outcome."""
+    spec, record_path = job
     return run_case(spec, record_path=record_path, keep_log=True)
 
 

@@ -139,9 +139,18 @@ class ResultStore:
                     raise ConfigError(
                         f"--resume: '{rows_path}' line {n} is not a case row: the file is damaged"
                     ) from None
-        out_dir.mkdir(parents=True, exist_ok=True)
-        meta_path.write_text(json.dumps(_fingerprint(campaign)) + "\n", encoding="utf-8")
-        self._file = rows_path.open("a", encoding="utf-8")
+        self._file: Any = None
+
+    def start(self) -> None:
+        """Create DIR and open ``cases.jsonl`` for the rows to come (after every check passed,
+        the cluster included: a refused campaign leaves no directory)."""
+        if self._file is not None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / CAMPAIGN_FILE).write_text(
+            json.dumps(_fingerprint(self.campaign)) + "\n", encoding="utf-8"
+        )
+        self._file = (self.out_dir / ROWS_FILE).open("a", encoding="utf-8")
 
     def done(self, cases: Iterable[Case]) -> set[str]:
         """The cases whose row is here with the same specification and no error."""
@@ -158,10 +167,13 @@ class ResultStore:
         self._file.flush()
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
     def write_table(self, cases: Sequence[Case]) -> Path:
         """``results.parquet``: the latest row of every case run, in the campaign's order."""
+        self.start()
         rows = [self.rows[c.case_id] for c in cases if c.case_id in self.rows]
         return write_parquet(rows, columns(self.campaign), self.out_dir / TABLE_FILE)
 

@@ -100,9 +100,10 @@ def run_sweep(
         todo = [c for c in cases if c.case_id not in done]
         if todo:
             with (
-                Progress(len(todo), "sweep", "case", quiet=quiet) as bar,
                 open_client(scheduler, workers) as client,
+                Progress(len(todo), "sweep", "case", quiet=quiet) as bar,
             ):
+                store.start()
 
                 def on_done(key: str, result: Any, exc: BaseException | None) -> None:
                     case = by_id[key]
