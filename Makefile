@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record bench-realtime bench-soak clean
+.PHONY: demo test test-fast test-socketcan bench-plant bench-loop bench-codec bench-record bench-realtime bench-soak bench-sweep clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -50,6 +50,10 @@ bench-plant: $(STAMP)
 # memory and per-cycle cost over a long run; BENCH_ARGS, e.g. --minutes 3 or --realtime
 bench-soak: $(STAMP)
 	$(BIN)/python -m benchmarks.soak_bench $(BENCH_ARGS)
+
+# campaign throughput on Dask (1 and 2 workers), overhead per case, memory per worker
+bench-sweep: $(STAMP)
+	$(BIN)/python -m benchmarks.sweep_bench $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) out

@@ -213,3 +213,34 @@ def test_split_over_two_controller_loops_gives_the_in_process_payloads() -> None
     assert {k: v for k, v in frames.items() if k != nmt} == {
         k: v for k, v in reference.items() if k != nmt
     }
+
+
+def test_a_model_without_the_leg_bodies_leaves_them_out_of_the_law(params: PlatformParams) -> None:
+    """``model = "platform_only"`` (the campaigns' model mismatch): at rest on target with the
+    true masses, the force is the platform's share of the static forces only -- the leg bodies'
+    weight is missing -- and the leg parts' estimates never move (their columns are zero)."""
+    m_p, m_u, m_l = true_parameters(params)
+    masses = {"theta_p_0": m_p, "theta_u_0": m_u, "theta_l_0": m_l}
+    pose = paper_trajectory().sample(0.0)[0]
+    plant = Plant(params)
+    plant.set_state(pose)
+    q = plant.leg_lengths
+    desired = [Desired(float(x), 0.0, 0.0) for x in q]
+    exact = _cycle(make_leg_units("as", masses, period_s=DT), 0, q, np.zeros(6), desired)
+    units = make_leg_units("as", {**masses, "model": "platform_only"}, period_s=DT)
+    platform = _cycle(units, 0, q, np.zeros(6), desired)
+    # the same with massless legs in the exact model: what the platform alone needs
+    light = make_leg_units(
+        "as", {"theta_p_0": m_p, "theta_u_0": 1e-3, "theta_l_0": 1e-3}, period_s=DT
+    )
+    alone = _cycle(light, 0, q, np.zeros(6), desired)
+    assert np.allclose(platform, alone, rtol=1e-4)
+    assert np.all(np.asarray(exact) - np.asarray(platform) > 500.0)  # the legs' weight missing
+    run = run_lockstep(
+        LoopConfig(controller="as", duration_s=0.2, controller_config={"model": "platform_only"})
+    )
+    assert run.log.estimates is not None
+    assert np.all(run.log.estimates[:, 1] == 40.0) and np.all(run.log.estimates[:, 2] == 80.0)
+    assert run.log.estimates[-1, 0] != 1000.0  # the platform's estimate adapts
+    with pytest.raises(ControllerConfigError, match=r"as config 'model': value 'legs'"):
+        make_leg_units("as", {"model": "legs"})

@@ -1,8 +1,8 @@
 """The ``hil`` command line (also ``python -m hil``; ``plant-emulator`` is ``hil emulate``).
 
 One module per subcommand (:mod:`hil.cli.busload`, :mod:`hil.cli.loop` for ``demo``, ``run`` and
-``emulate``, :mod:`hil.cli.compare`, :mod:`hil.cli.replay`), what they share in
-:mod:`hil.cli.common`, and the parser, signals and failure rule in :mod:`hil.cli.program`.
+``emulate``, :mod:`hil.cli.compare`, :mod:`hil.cli.replay`, :mod:`hil.cli.sweep`), what they
+share in :mod:`hil.cli.common`, and the parser, signals and failure rule in :mod:`hil.cli.program`.
 Subcommands register in :data:`hil.cli.program._COMMANDS` (name -> (adder, runner)); a new one
 needs an ``_add_<name>(subparsers)`` that declares its options and a ``_run_<name>(args) -> int``.
 
