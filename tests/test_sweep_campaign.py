@@ -180,3 +180,36 @@ def test_shipped_campaigns_validate_and_expand() -> None:
     settings = full.controllers["as-mismatch"].settings
     assert settings["model"] == "platform_only"
     assert full.controllers["fafs-cond20"].settings == {"K_G": 3600.0, "D_G_0": 1000.0}
+
+
+def test_a_case_whose_run_is_refused_is_named_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(
+        '[campaign]\nname = "t"\nseed = 1\nduration_s = 0.5\n[controllers.p]\ncontroller = "pid"\n'
+        "[axes]\nrate_hz = [1000.0, 9000.0]\n"
+    )
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.count("\n") == 1
+        and "case p/rate_hz=9000/seed=0: " in err
+        and "above the 70 % limit" in err
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_fault_axes_move_the_plans_cycles_and_seed_each_case() -> None:
+    drop = {"kind": "drop", "messages": ["FEEDBACK_FD_2"], "direction": "tx"}
+    event = {"kind": "drive_fault", "leg": 3, "cycle": 150, "code": "over_current"}
+    plans = {"fb2": {"fault": [{**drop, "from_cycle": 100, "to_cycle": 119}, event]}}
+    data = _data(faults=plans, axes={"fault": ["none", "fb2"], "fault_cycle": [200, 300]})
+    cases = {c.case_id: c for c in expand(parse_campaign(data, "c.toml"))}
+    assert cases["pid/fault=none/fault_cycle=200/seed=0"].spec.faults is None
+    plan = cases["pid/fault=fb2/fault_cycle=300/seed=1"].spec.faults
+    assert plan is not None
+    drop, event = plan["fault"]
+    assert (drop["from_cycle"], drop["to_cycle"], event["cycle"]) == (300, 319, 300)
+    assert plan["seed"] == derive_seed(cases["pid/fault=fb2/fault_cycle=300/seed=1"].seed, "faults")
+    assert plan["seed"] != cases["pid/fault=fb2/fault_cycle=300/seed=0"].spec.faults["seed"]

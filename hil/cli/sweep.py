@@ -41,7 +41,11 @@ def _add_sweep(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     parser.add_argument(
         "--resume", action="store_true", help="go on with DIR: skip the cases it holds"
     )
-    parser.add_argument("--case", metavar="ID", help="rerun this case alone (log and figures)")
+    parser.add_argument(
+        "--case",
+        metavar="ID",
+        help="rerun this case alone (log and figures; with --quick if the campaign had it)",
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or lines")
 

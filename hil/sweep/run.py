@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError
+from hil.platform.errors import PlantError
 from hil.progress import Progress
 from hil.runs.case import CaseSpec, empty_row, loop_config, run_case, run_case_row
 from hil.sweep.campaign import Campaign
@@ -42,21 +43,54 @@ def profile_rate(campaign: Campaign) -> float:
     return float(load_profile(campaign.profile).rate_hz)
 
 
+def _shape(spec: CaseSpec) -> tuple[Any, ...]:
+    """What a case's run configuration is checked for, but its drawn values and its seeds."""
+    faults = None if spec.faults is None else {k: v for k, v in spec.faults.items() if k != "seed"}
+    return (
+        spec.controller,
+        repr(sorted(spec.settings.items())),
+        spec.rate_hz,
+        spec.trajectory,
+        repr(faults),
+        spec.frame_loss > 0,
+        spec.noise > 0,
+        spec.payload > 0,
+        spec.mismatch != 0,
+    )
+
+
 def check_cases(cases: Sequence[Case]) -> None:
-    """Every distinct run configuration of the campaign, checked before anything runs: a refusal
-    names the case (the bus budget of a rate, a payload beyond the parameter file's range...)."""
+    """The campaign's run configurations, checked before anything runs: one case of each kind
+    (law and settings, rate, trajectory, fault plan, which conditions it has) and the cases with
+    the extreme payload, mismatch, noise and loss; a refusal names the case (the bus budget of a
+    rate, a payload beyond the parameter file's range, a fault cycle past the run...). The axes'
+    own ranges were checked with the file."""
     from hil.runs.lockstep import prepare
 
-    seen: set[tuple[Any, ...]] = set()
+    chosen: dict[tuple[Any, ...], Case] = {}
     for case in cases:
+        chosen.setdefault(_shape(case.spec), case)
+    extremes = (
+        [
+            max(cases, key=lambda c: c.spec.payload),
+            max(cases, key=lambda c: c.spec.mismatch),
+            min(cases, key=lambda c: c.spec.mismatch),
+            max(cases, key=lambda c: c.spec.noise),
+            max(cases, key=lambda c: c.spec.frame_loss),
+        ]
+        if cases
+        else []
+    )
+    prepared: set[tuple[Any, ...]] = set()
+    for case in [*chosen.values(), *extremes]:
         spec = case.spec
-        key = (spec.controller, spec.rate_hz, spec.trajectory, spec.payload, spec.mismatch)
         try:
             cfg = loop_config(spec)
-            if key not in seen:
-                seen.add(key)
+            key = (spec.controller, spec.rate_hz, spec.trajectory)
+            if key not in prepared:  # the bus budget and the trajectory's stroke
+                prepared.add(key)
                 prepare(cfg)
-        except ConfigError as exc:
+        except (ConfigError, PlantError) as exc:  # a payload beyond the parameter file's range
             raise ConfigError(f"case {case.case_id}: {exc}") from None
 
 
