@@ -19,6 +19,7 @@ import hil.bus.opener as bus_module
 from hil.cli import EXIT_USAGE, main
 
 LOG = Path(__file__).parent / "data" / "demo-fafs-0.2s.mcap"
+CAMPAIGN = str(Path(__file__).resolve().parents[1] / "campaigns" / "paper-ordering.toml")
 USAGE = EXIT_USAGE
 
 # (argv, exit status, a fragment of the one stderr line)
@@ -84,6 +85,21 @@ CONFIGURATION: list[tuple[list[str], int, str]] = [
     (["replay", "{log}", "--import", "{dir}"], USAGE, "--import '{dir}': is a directory"),
     (["replay", "{missing}"], USAGE, "cannot be read"),
     (["replay", "{log}", "--onto-bus"], USAGE, "give the bus with --channel"),
+    (["sweep", "{missing}", "--out", "{out}"], USAGE, "campaign '{missing}': cannot be read"),
+    (["sweep", "{log}", "--out", "{out}"], USAGE, "binary data (or UTF-16), not UTF-8 text"),
+    (["sweep", CAMPAIGN, "--out", "{file}"], USAGE, "is a file, not a directory"),
+    (
+        ["sweep", CAMPAIGN, "--out", "{out}", "--scheduler", "localhost:8786"],
+        USAGE,
+        "must be an address like tcp://127.0.0.1:8786",
+    ),
+    (
+        ["sweep", CAMPAIGN, "--out", "{out}", "--scheduler", "tcp://h:1", "--workers", "2"],
+        USAGE,
+        "--workers is for the local cluster",
+    ),
+    (["sweep", CAMPAIGN, "--out", "{out}", "--case", "x", "--resume"], USAGE, "--case runs one"),
+    (["sweep", CAMPAIGN, "--out", "{out}", "--case", "pid/x"], USAGE, "no such case"),
 ]
 
 # every subcommand that opens a bus, with the arguments that make it open one

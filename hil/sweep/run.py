@@ -94,6 +94,18 @@ def check_cases(cases: Sequence[Case]) -> None:
             raise ConfigError(f"case {case.case_id}: {exc}") from None
 
 
+MODEL_BASED_COST = 4
+"""A-S's cost per cycle against the model-free laws' (six replicas of the centralized law:
+24 s against 6 s for a 6 s run, README "The four controllers")."""
+
+
+def cost(spec: CaseSpec, profile_rate_hz: float) -> int:
+    """A case's expected cost, in cycles (x 4 for A-S): its priority on the cluster."""
+    rate = spec.rate_hz if spec.rate_hz is not None else profile_rate_hz
+    factor = MODEL_BASED_COST if spec.controller == "as" else 1
+    return int(spec.duration_s * rate * factor)
+
+
 def find_case(cases: Sequence[Case], case_id: str) -> Case:
     for case in cases:
         if case.case_id == case_id:
@@ -155,6 +167,7 @@ def run_sweep(
                     [(c.case_id, c.spec) for c in todo],
                     on_done,
                     prefix=f"case-{campaign.name}",
+                    priorities=[cost(c.spec, rate) for c in todo],
                 )
         files = [store.write_table(cases)]
     finally:
