@@ -144,3 +144,35 @@ def test_resume_skips_the_cases_held_and_runs_the_others(
     for case_id, row in rows.items():  # the cases run again give the same metrics
         if first[case_id]["status"] == "ok":
             assert [row[m] for m in ROWS] == [first[case_id][m] for m in ROWS]
+
+
+def dying_task(spec: CaseSpec) -> dict[str, Any]:
+    """The workers' task, but the first attempt at one case kills its worker process (as an
+    out-of-memory kill would): Dask's nanny restarts the worker and the scheduler runs the case
+    again."""
+    import os
+
+    marker = Path(os.environ["HIL_SWEEP_TEST_MARKERS"]) / "died"
+    if spec.case_id.startswith("pid/") and not marker.exists():
+        marker.write_text(spec.case_id)
+        os._exit(1)
+    return run_case_row(spec)
+
+
+def test_a_worker_that_dies_is_replaced_and_its_case_run_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("HIL_SWEEP_TEST_MARKERS", str(tmp_path))  # before the workers start
+    path = tmp_path / "c.toml"
+    path.write_text(
+        '[campaign]\nname = "die"\nseed = 1\nduration_s = 0.2\ntable2_from_s = 0.1\n'
+        '[controllers.pid]\ncontroller = "pid"\n[axes]\nrate_hz = [1000.0, 500.0]\n'
+    )
+    result = run_sweep(load_campaign(path), tmp_path / "o", workers=1, quiet=True, task=dying_task)
+    died = (tmp_path / "died").read_text()
+    rows = {r["case_id"]: r for r in read_table(tmp_path / "o" / "results.parquet")}
+    assert result.errors == [] and set(rows) == {
+        "pid/rate_hz=1000/seed=0",
+        "pid/rate_hz=500/seed=0",
+    }
+    assert rows[died]["status"] == "ok" and rows[died]["dq1"] > 0

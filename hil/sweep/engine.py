@@ -132,15 +132,26 @@ def run_tasks(
     *,
     prefix: str = "case",
     retries: int = RETRIES,
+    priorities: Sequence[int] | None = None,
 ) -> None:
     """Submit ``fn(arg)`` for every ``(key, arg)`` of ``items`` and call
     ``on_done(key, result, None)`` (or ``on_done(key, None, exc)`` for a task Dask gave up on) as
-    each finishes. On an interrupt the tasks still queued are cancelled."""
+    each finishes. ``priorities``: Dask's task priorities (higher first; the sweep gives the
+    longest cases the highest, so that a campaign does not end on one long case). On an
+    interrupt the tasks still queued are cancelled."""
     from distributed import as_completed
 
     futures = {}
-    for key, arg in items:
-        fut = client.submit(in_worker, fn, arg, key=f"{prefix}-{key}", pure=False, retries=retries)
+    for i, (key, arg) in enumerate(items):
+        fut = client.submit(
+            in_worker,
+            fn,
+            arg,
+            key=f"{prefix}-{key}",
+            pure=False,
+            retries=retries,
+            priority=0 if priorities is None else priorities[i],
+        )
         futures[fut.key] = (key, fut)
     by_key = {fut.key: key for key, fut in futures.values()}
     try:
