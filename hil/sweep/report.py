@@ -3,8 +3,9 @@ controller pairs ("is A at or below B"), the trips, the worst cases and the erro
 
 The three error groups of Table 2 are summarized per case by their worst row: ``pose`` (max of X,
 Y, Z, m), ``dq`` (max of dq1..dq6, m: tracking) and ``eps`` (max of eps1..eps6: synchronization),
-each over the campaign's metrics that it keeps. Distributions use the cases that ended normally;
-a trip is counted, not averaged in.
+each over the campaign's metrics that it keeps. Distributions and comparisons use the cases that
+covered their whole trajectory (:func:`complete`: ended normally, or tripped only in the end-of-run
+stop, as ``hil compare`` counts them); a trip during the trajectory is counted, not averaged in.
 """
 
 from __future__ import annotations
@@ -35,6 +36,18 @@ BIN_ABOVE = 4
 of equal width in the by-axis tables and plots."""
 
 Row = Mapping[str, Any]
+
+
+def complete(row: Row) -> bool:
+    """The case covered its whole trajectory: it ended normally, or its trip came only after the
+    trajectory's end (in the end-of-run stop: ``trip_t_s`` past the log's last sample), so its
+    metrics are those of the whole run (as ``hil compare`` counts it)."""
+    if row["status"] == "ok":
+        return True
+    trip_t, end = row["trip_t_s"], row["t_end_s"]
+    return (
+        row["status"] == "trip" and not math.isnan(trip_t) and not math.isnan(end) and trip_t > end
+    )
 
 
 def worst(row: Row, group: str) -> float:
@@ -100,7 +113,7 @@ def outcome_table(
             str(len(mine)),
             *(str(count[s]) for s in ("ok", "trip", "never_active", "error")),
         ]
-        ok = [r for r in mine if r["status"] == "ok"]
+        ok = [r for r in mine if complete(r)]
         for g in groups:
             values = np.array([worst(r, g) for r in ok])
             values = values[~np.isnan(values)]
@@ -126,9 +139,9 @@ def by_axis_table(
         cells = [v]
         for name in controllers:
             mine = [r for r in rows if r["controller"] == name and labels[r["case_id"]] == v]
-            ok = [worst(r, group) for r in mine if r["status"] == "ok"]
+            ok = [worst(r, group) for r in mine if complete(r)]
             ok = [x for x in ok if not math.isnan(x)]
-            trips = sum(r["status"] in ("trip", "never_active") for r in mine)
+            trips = sum(r["status"] in ("trip", "never_active") and not complete(r) for r in mine)
             cell = _fmt(float(np.median(ok))) if ok else "-"
             if trips:
                 cell += f" ({trips}/{len(mine)} trips)"
@@ -152,19 +165,19 @@ def pair_rows(rows: Sequence[Row], a: str, b: str) -> list[tuple[Row, Row]]:
 
 def pair_table(rows: Sequence[Row], a: str, b: str, axes: Sequence[str]) -> list[str]:
     """How often ``a``'s tracking (dq) and sync (eps) errors are at or below ``b``'s where both
-    ended normally, how often only one of them did, overall and by each varied axis; the median
-    ratio a / b."""
+    covered their whole trajectory (:func:`complete`), how often only one of them did, overall and
+    by each varied axis; the median ratio a / b."""
     ran = pair_rows(rows, a, b)
     lines = [
-        f"| condition | both ended normally | only {a} | only {b} | {a} dq <= {b} dq | "
+        f"| condition | both complete | only {a} | only {b} | {a} dq <= {b} dq | "
         f"{a} eps <= {b} eps | median dq ratio | median eps ratio |",
         "|---|---|---|---|---|---|---|---|",
     ]
 
     def line(label: str, both: Sequence[tuple[Row, Row]]) -> str:
-        only_a = sum(x["status"] == "ok" and y["status"] != "ok" for x, y in both)
-        only_b = sum(x["status"] != "ok" and y["status"] == "ok" for x, y in both)
-        subset = [(x, y) for x, y in both if x["status"] == "ok" and y["status"] == "ok"]
+        only_a = sum(complete(x) and not complete(y) for x, y in both)
+        only_b = sum(not complete(x) and complete(y) for x, y in both)
+        subset = [(x, y) for x, y in both if complete(x) and complete(y)]
         if not subset:
             return f"| {label} | 0 | {only_a} | {only_b} | - | - | - | - |"
         cells = [label, str(len(subset)), str(only_a), str(only_b)]
@@ -235,9 +248,9 @@ def report_markdown(campaign: Campaign, rows: Sequence[Row], wall_s: float) -> s
             "|---|---|---|",
         ]
         lines += [f"| {c} | {k} | {n} |" for (c, k), n in sorted(trips.items())]
-    lines += ["", "## Worst cases (max dq of the cases that ended normally)", ""]
+    lines += ["", "## Worst cases (max dq of the complete cases)", ""]
     for name in controllers:
-        ok = [r for r in rows if r["controller"] == name and r["status"] == "ok"]
+        ok = [r for r in rows if r["controller"] == name and complete(r)]
         ok = sorted(
             (r for r in ok if not math.isnan(worst(r, "dq"))), key=lambda r: -worst(r, "dq")
         )
