@@ -17,6 +17,7 @@ from hil.sweep.report import (
     GROUP_TITLES,
     _sorted_labels,
     axis_labels,
+    complete,
     kept_groups,
     varied_axes,
     worst,
@@ -42,14 +43,14 @@ def distribution_figure(
     labels = axis_labels(rows, axis)
     values = _sorted_labels(list(labels.values()))
     plt, fig, panels = _panels(len(controllers))
-    fig.suptitle(f"{GROUP_TITLES[group]} by {axis} (cases that ended normally)")
+    fig.suptitle(f"{GROUP_TITLES[group]} by {axis} (cases that covered the trajectory)")
     for ax, name in zip(panels, controllers, strict=False):
         data = []
         for v in values:
             xs = [
                 worst(r, group)
                 for r in rows
-                if r["controller"] == name and r["status"] == "ok" and labels[r["case_id"]] == v
+                if r["controller"] == name and complete(r) and labels[r["case_id"]] == v
             ]
             data.append([x for x in xs if not math.isnan(x) and x > 0] or [math.nan])
         ax.boxplot(data, showfliers=True)
