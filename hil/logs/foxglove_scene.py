@@ -287,8 +287,10 @@ class FoxgloveScene:
             leg = self._feedback_topics[topic] = _feedback_leg(topic)
         if leg > 0:
             status = signals.get("status")
-            if status is not None:
-                sw = self.statusword[leg - 1] = int(status)
+            if status is not None and (sw := int(status)) != self.statusword[leg - 1]:
+                # a statusword unchanged since the last frame is a state already compared: a
+                # sample since then took it as its state, or it was flagged as changed then
+                self.statusword[leg - 1] = sw
                 if state_from_statusword(sw) is not self._sampled_states[leg - 1]:
                     self._state_changed = True
             if self._kinematics is not None and "position_m" in signals:
