@@ -401,9 +401,11 @@ def _sigkill_run(vcan_channel: str, tmp_path: Any, attempt: int) -> dict[str, An
     stats_out = tmp_path / f"controller-{attempt}.json"
     common = [
         "--interface", "socketcan", "--channel", vcan_channel, "--rate-hz", str(SIGKILL_RATE_HZ),
-        "--duration-s", "60", "--controller", "pid", "--set", "Kp=20000", "--set", "Ki=1000",
-        "--set", "Kd=2000", "--trajectory", str(csv), "--config", str(config),
+        "--duration-s", "60", "--trajectory", str(csv), "--config", str(config),
     ]  # fmt: skip
+    # the law is the controller's alone: `hil emulate` refuses controller options (exit 2),
+    # which would leave the controller without drives
+    law = ["--controller", "pid", "--set", "Kp=20000", "--set", "Ki=1000", "--set", "Kd=2000"]
     proto = Protocol.load()
     emcy_ids = {proto.message(f"EMCY_{leg}").frame_id: leg for leg in range(1, 7)}
     unit_1 = proto.message("UNIT_1").frame_id
@@ -417,7 +419,7 @@ def _sigkill_run(vcan_channel: str, tmp_path: Any, attempt: int) -> dict[str, An
         )  # fmt: skip
         controller = subprocess.Popen(
             [sys.executable, "-m", "hil", "run", "--realtime", "--timeout-s", "60",
-             "--stats-out", str(stats_out), *common],
+             "--stats-out", str(stats_out), *common, *law],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         decoder = proto.decoder()

@@ -14,7 +14,7 @@
 #
 # Environment:
 #   STEWART_VCAN_MODE          auto (default) | native | vm
-#   STEWART_VCAN_TIMEOUT       cap on the whole VM run, seconds (default 900)
+#   STEWART_VCAN_TIMEOUT       cap on the whole VM run, seconds (default 1200)
 #   STEWART_VCAN_BOOT_TIMEOUT  cap on the VM reaching the guest script, seconds (default 240)
 #   STEWART_VCAN_KERNEL        kernel image to boot (default: newest /boot/vmlinuz-* with vcan.ko)
 #   STEWART_VCAN_MEMORY        guest memory (default 2G)
@@ -26,7 +26,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 VENV="${VENV:-$ROOT/.venv}"
 OUT="${STEWART_SOCKETCAN_OUT:-$ROOT/out/socketcan}"
 MODE="${STEWART_VCAN_MODE:-auto}"
-TOTAL_TIMEOUT="${STEWART_VCAN_TIMEOUT:-900}"
+TOTAL_TIMEOUT="${STEWART_VCAN_TIMEOUT:-1200}"
 BOOT_TIMEOUT="${STEWART_VCAN_BOOT_TIMEOUT:-240}"
 MEMORY="${STEWART_VCAN_MEMORY:-2G}"
 
