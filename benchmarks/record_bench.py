@@ -38,7 +38,7 @@ from hil.protocol.profiles import load_profile
 from hil.runs.lockstep import LoopConfig, run_lockstep
 
 DURATION_S = 2.0
-REPEATS = 3
+REPEATS = 5
 FRAMES_PER_CYCLE = 13  # SYNC_FD + 6 FEEDBACK_FD + 6 UNIT
 HEARTBEATS_PER_S = 6 * 10  # six drives at 10 Hz
 TARGET_RATIO = 3.0
@@ -146,6 +146,10 @@ def main() -> None:
           f"{100 * scene_ms / frames_ms:.1f} % of recording the FD profile's frames "
           f"({frames_ms:.0f} ms/s); the truth they read, {truth_us:.0f} us per record, "
           "is in every emulator's log anyway")  # fmt: skip
+    scene_total_ms = (fd_rate / scene_rate - fd_rate / rec_rate) * 1000
+    print(f"  the 3D channels in all, per second of the FD profile at {profile.rate_hz:g} Hz: "
+          f"{scene_total_ms:.0f} ms ({frames_ms:.0f} -> {fd_rate / scene_rate * 1000:.0f} ms "
+          "of recording)")  # fmt: skip
     print(f"frames recorded: {recorded} of {n}; read back: {len(contents.frames)}")
     print(f"replay-decode (verified read + DBC decode):   {dec_rate:>10,.0f} frames/s")
     print(f"FD profile at {profile.rate_hz:g} Hz:  {fd_rate:>10,.0f} frames/s "

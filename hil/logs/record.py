@@ -28,6 +28,7 @@ bus's earlier receive time); the record itself keeps its time stamp.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -35,9 +36,10 @@ from types import TracebackType
 from typing import IO, Any
 
 import can
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 from hil import __version__
+from hil.logs.mcap_writer import ChunkWriter
 from hil.protocol.codec import Decoded, Protocol
 
 FRAME_SCHEMA: dict[str, Any] = {
@@ -83,6 +85,65 @@ def frame_record(
     }
 
 
+_BOOL = ("false", "true")
+_DIRECTION = {None: "}", "rx": ', "dir": "rx"}', "tx": ', "dir": "tx"}'}
+_float_repr = float.__repr__
+
+
+def frame_json(
+    msg: can.Message,
+    cycle: int = -1,
+    *,
+    timestamp: float | None = None,
+    direction: str | None = None,
+) -> bytes:
+    """``json.dumps`` of :func:`frame_record` (with ``"dir"`` when ``direction`` is given),
+    byte for byte, in one format instead of a dict and the encoder: a third of the time."""
+    stamp = msg.timestamp if timestamp is None else timestamp
+    tail = _DIRECTION.get(direction)
+    if (
+        tail is None
+        or type(stamp) is not float
+        or not math.isfinite(stamp)
+        or type(cycle) is not int
+    ):
+        record = frame_record(msg, cycle, timestamp=timestamp)
+        if direction is not None:
+            record["dir"] = direction
+        return json.dumps(record).encode()
+    return (
+        f'{{"timestamp": {_float_repr(stamp)}, "id": {int(msg.arbitration_id)}, '
+        f'"extended": {_BOOL[bool(msg.is_extended_id)]}, "fd": {_BOOL[bool(msg.is_fd)]}, '
+        f'"brs": {_BOOL[bool(msg.bitrate_switch)]}, "error": {_BOOL[bool(msg.is_error_frame)]}, '
+        f'"remote": {_BOOL[bool(msg.is_remote_frame)]}, "dlc": {int(msg.dlc)}, '
+        f'"data": "{msg.data.hex()}", "cycle": {cycle}{tail}'
+    ).encode()
+
+
+def signals_json(
+    template: tuple[tuple[str, ...], str], log_time_s: float, signals: Mapping[str, float]
+) -> bytes:
+    """``json.dumps({"log_time_s": log_time_s, **signals})`` byte for byte, through the
+    record's ``template`` (:func:`signals_template`) when its names are the template's and
+    every value is a finite float (written as ``json`` writes a float, ``float.__repr__``);
+    anything else (an int, a bool, a NaN, other names) through ``json.dumps``."""
+    keys, fmt = template
+    try:
+        if tuple(signals) == keys and math.isfinite(log_time_s + sum(signals.values())):
+            return (fmt % (_float_repr(log_time_s), *map(_float_repr, signals.values()))).encode()
+    except TypeError:  # a value that is not a float
+        pass
+    return json.dumps({"log_time_s": log_time_s, **signals}).encode()
+
+
+def signals_template(signals: Mapping[str, float]) -> tuple[tuple[str, ...], str]:
+    """The names of a signals record and its format, ``{"log_time_s": %s, "NAME": %s, ...}``
+    (each name quoted as ``json`` quotes it)."""
+    keys = tuple(signals)
+    fields = "".join(", " + json.dumps(k).replace("%", "%%") + ": %s" for k in keys)
+    return keys, '{"log_time_s": %s' + fields + "}"
+
+
 def _schema_for(title: str, fields: Mapping[str, str]) -> dict[str, Any]:
     props: dict[str, Any] = {"log_time_s": {"type": "number"}}
     for name, unit in fields.items():
@@ -106,7 +167,7 @@ class McapRecorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(
+        self._writer = ChunkWriter(
             self._stream,
             chunk_size=chunk_size,
             compression=CompressionType.ZSTD,
@@ -117,6 +178,8 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self._log_time_ns: dict[int, int] = {}  # the last log time of each channel
+        self._frame_channels: dict[str, int] = {}  # bus name -> its frames channel
+        self._templates: dict[int, tuple[tuple[str, ...], str]] = {}  # signals records' formats
         self.frames_recorded: dict[str, int] = {}
         self.messages_recorded = 0
         self._closed = False
@@ -185,11 +248,14 @@ class McapRecorder:
         timestamp: float | None = None,
         direction: str | None = None,
     ) -> None:
-        cid = self.channel(f"/can/{bus_name}/frames", FRAME_SCHEMA)
-        record = frame_record(msg, cycle, timestamp=timestamp)
-        if direction is not None:
-            record["dir"] = direction
-        self.write(cid, record["timestamp"], record)
+        cid = self._frame_channels.get(bus_name)
+        if cid is None:
+            cid = self._frame_channels[bus_name] = self.channel(
+                f"/can/{bus_name}/frames", FRAME_SCHEMA
+            )
+        stamp = msg.timestamp if timestamp is None else timestamp
+        data = frame_json(msg, cycle, timestamp=timestamp, direction=direction)
+        self.write_bytes(cid, round(stamp * 1e9), data)
         self.frames_recorded[bus_name] = self.frames_recorded.get(bus_name, 0) + 1
 
     def record_signals(
@@ -202,7 +268,10 @@ class McapRecorder:
         cid = self._channels.get(topic)
         if cid is None:
             cid = self.channel(topic, _schema_for(topic, units or {k: "" for k in signals}))
-        self.write(cid, log_time_s, {"log_time_s": log_time_s, **signals})
+        template = self._templates.get(cid)
+        if template is None or template[0] != tuple(signals):
+            template = self._templates[cid] = signals_template(signals)
+        self.write_bytes(cid, round(log_time_s * 1e9), signals_json(template, log_time_s, signals))
         if self.scene is not None:
             self.scene.on_signals(topic, log_time_s, signals)
 
