@@ -320,10 +320,74 @@ def test_hil_run_serves_live_and_its_log_has_the_feedbacks_pose(tmp_path: Path) 
         )
 
 
-def test_hil_run_foxglove_needs_a_recording(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["run", "--foxglove", "8765"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "give --record FILE.mcap too" in err[0], err
+def test_hil_run_serves_live_without_a_recording(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``hil run --foxglove PORT`` without ``--record``: the same channels served, no file
+    written (the controller through the command; its emulator a thread on the same bus)."""
+    import uuid
+
+    from hil.runs.lockstep import BusConfig, LoopConfig
+    from hil.runs.processes import serve_emulator
+
+    channel = f"fox-{uuid.uuid4().hex}"
+    errors: list[BaseException] = []
+
+    def emulate() -> None:
+        try:
+            serve_emulator(
+                LoopConfig(duration_s=0.5, bus=BusConfig("virtual", channel)), timeout_s=30
+            )
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    monkeypatch.chdir(tmp_path)
+    port = _free_port()
+    got: dict[str, Any] = {}
+    listener = threading.Thread(target=_listen, args=(port, got), daemon=True)
+    listener.start()
+    emulator = threading.Thread(target=emulate)
+    emulator.start()
+    status = main(["run", "-i", "virtual", "-c", channel, "--duration-s", "0.5",
+                   "--timeout-s", "30", "--foxglove", f"127.0.0.1:{port}"])  # fmt: skip
+    emulator.join(60)
+    listener.join(30)
+    assert status == 0 and not errors, errors
+    out = capsys.readouterr().out
+    assert "live view only: nothing is recorded" in out
+    assert json.loads(out[out.index("{") :])["extra"]["recording"]["path"] is None
+    assert len(got["/can/virtual/frames"]) > 100 and len(got["/tf"]) > 5
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_a_writer_process_serves_live_without_a_file(tmp_path: Path) -> None:
+    """A realtime master's writer process with no path: it serves, and writes no file."""
+    from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
+    from hil.logs.replay import read_log
+    from hil.runs.lockstep import LoopConfig, run_lockstep
+
+    source = tmp_path / "source.mcap"
+    run_lockstep(LoopConfig(duration_s=0.05, record_path=source))
+    frames = read_log(source).frames
+    port = _free_port()
+    writer = RecordingProcess(None, metadata={}, dbc_text=None, dbc_path=None,
+                              bus_name="virtual", live=("127.0.0.1", port))  # fmt: skip
+    got: dict[str, Any] = {}
+    listener = threading.Thread(target=_listen, args=(port, got), daemon=True)
+    listener.start()
+    tap = ProcessFrameRecorder(writer)
+    deadline = time.monotonic() + 60
+    while not got.get("/can/virtual/frames") and time.monotonic() < deadline:
+        for _, msg in frames:
+            msg.timestamp += 1.0
+            tap(msg, "rx")
+        tap.flush()
+        time.sleep(0.05)
+    result = writer.close()
+    listener.join(30)
+    assert got.get("/can/virtual/frames")
+    assert result["frames_recorded"] >= len(frames)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["source.mcap"]
 
 
 def test_a_writer_process_serves_its_log_live(tmp_path: Path) -> None:

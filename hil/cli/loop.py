@@ -22,7 +22,7 @@ from hil.cli.common import (
     _profile,
     _realtime_options,
 )
-from hil.errors import ConfigError, RunError
+from hil.errors import RunError
 
 
 def _add_demo(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -166,11 +166,6 @@ def _run_run(args: argparse.Namespace) -> int:
     from hil.runs.processes import LockstepTimeoutError, run_controller
 
     endpoint = _foxglove_endpoint(args)
-    if endpoint is not None and not args.record:
-        raise ConfigError(
-            f"--foxglove {args.foxglove}: serves the recording as it is written; give --record "
-            "FILE.mcap too"
-        )
     _check_process_outputs(args)
     options = _realtime_options(args)
     cfg = _recording_config(args)

@@ -151,12 +151,35 @@ def _schema_for(title: str, fields: Mapping[str, str]) -> dict[str, Any]:
     return {"type": "object", "title": title, "properties": props}
 
 
+class Discard:
+    """Where a recorder without a file writes (``path`` None: a live view only): it counts
+    the bytes, so that the writer's offsets are what they would be in a file, and keeps
+    nothing."""
+
+    def __init__(self) -> None:
+        self.size = 0
+
+    def write(self, data: bytes) -> int:
+        self.size += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.size
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 class McapRecorder:
-    """Writes one run to an MCAP file; a context manager, safe to close twice."""
+    """Writes one run to an MCAP file (``path`` None: to no file, for a live view only); a
+    context manager, safe to close twice."""
 
     def __init__(
         self,
-        path: str | Path,
+        path: str | Path | None,
         *,
         metadata: Mapping[str, str] | None = None,
         dbc_text: str | None = None,
@@ -164,9 +187,13 @@ class McapRecorder:
         live: Any = None,
         own_live: bool = False,
     ) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self.path = None if path is None else Path(path)
+        self._stream: IO[bytes] | Discard
+        if self.path is None:  # a live view only: the same records, served and not kept
+            self._stream = Discard()
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = ChunkWriter(
             self._stream,
             chunk_size=chunk_size,

@@ -53,7 +53,7 @@ CLOSE_TIMEOUT_S = 120.0
 def _writer_main(
     conn: Connection,
     done: Connection,
-    path: str,
+    path: str | None,
     metadata: dict[str, str],
     dbc_text: str | None,
     dbc_path: str | None,
@@ -148,7 +148,7 @@ class RecordingProcess:
 
     def __init__(
         self,
-        path: str | Path,
+        path: str | Path | None,
         *,
         metadata: Mapping[str, str],
         dbc_text: str | None,
@@ -157,8 +157,10 @@ class RecordingProcess:
         scene: SceneSpec | None = None,
         live: tuple[str, int] | None = None,
     ) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = None if path is None else Path(path)
+        self._what = "the live view" if self.path is None else f"recording '{self.path}'"
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         ctx = multiprocessing.get_context("spawn")
         reader, self._conn = ctx.Pipe(duplex=False)
         done_reader, done_writer = ctx.Pipe(duplex=False)
@@ -168,7 +170,7 @@ class RecordingProcess:
             args=(
                 reader,
                 done_writer,
-                str(self.path),
+                None if self.path is None else str(self.path),
                 {k: str(v) for k, v in metadata.items()},
                 dbc_text,
                 None if dbc_path is None else str(dbc_path),
@@ -195,7 +197,7 @@ class RecordingProcess:
         """The writer's first word: ready (serving live, or not), or why it could not start."""
         if not self._done.poll(START_TIMEOUT_S):
             self._process.kill()
-            raise HilError(f"recording '{self.path}': the writer process did not start")
+            raise HilError(f"{self._what}: the writer process did not start")
         started = self._done.recv_bytes()
         if started.startswith(b"error:"):  # the live server could not start: a usage error
             self._process.join(START_TIMEOUT_S)
@@ -225,7 +227,7 @@ class RecordingProcess:
                     return  # the pipe is full: the rest goes with the next batch
                 except BrokenPipeError as exc:
                     raise HilError(
-                        f"recording '{self.path}': the writer process is gone ({exc})"
+                        f"{self._what}: the writer process is gone ({exc})"
                     ) from exc
                 del pending[:n]
         finally:
@@ -256,7 +258,7 @@ class RecordingProcess:
         self._process.join(CLOSE_TIMEOUT_S)
         if self._process.exitcode != 0:
             raise HilError(
-                f"recording '{self.path}': the writer process failed (exit "
+                f"{self._what}: the writer process failed (exit "
                 f"{self._process.exitcode}); the log may be incomplete"
             )
         return self.result

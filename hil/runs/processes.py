@@ -108,8 +108,9 @@ def open_recorder(
     ``scene`` (an in-process recorder): the 3D channels it records
     (:mod:`hil.logs.foxglove_scene`; a writer process gets it as data, without the desired
     pose); ``live``: the server that serves its channels, or the ``(host, port)`` to start one
-    on, in this process or in the writer process."""
-    if cfg.record_path is None:
+    on, in this process or in the writer process. Without ``cfg.record_path`` but with
+    ``live``: the same recorder without a file (the channels are served, not kept)."""
+    if cfg.record_path is None and live is None:
         return None
     dbc_text = Path(setup.protocol.source).read_text(encoding="utf-8")
     params_source = str(setup.params.source)
@@ -132,7 +133,10 @@ def open_recorder(
             scene=None if scene is None else scene.spec(),
             live=_endpoint(live),
         )
-    print(f"recording to {cfg.record_path}", flush=True)
+    if cfg.record_path is None:
+        print("live view only: nothing is recorded (--record FILE.mcap keeps a log)", flush=True)
+    else:
+        print(f"recording to {cfg.record_path}", flush=True)
     return recorder
 
 
@@ -162,7 +166,8 @@ def _close(recorder: Recorder | None, tap: Tap | None, stats: ProcessStats) -> N
         tap.flush()  # what the loop had not handed over yet (an error, a signal)
     recorder.close()
     if tap is not None:
-        stats.extra["recording"] = {"path": str(recorder.path), **tap.stats()}
+        path = None if recorder.path is None else str(recorder.path)
+        stats.extra["recording"] = {"path": path, **tap.stats()}
 
 
 def serve_emulator(
@@ -323,7 +328,7 @@ def run_controller(
     # the realtime master hands its log to a writer process once per cycle; a follower has no
     # schedule to find slack in, so it writes as frames come
     writer_process = realtime and sync_master and opts.defer_recording
-    in_process = cfg.record_path is not None and not writer_process
+    in_process = (cfg.record_path is not None or live is not None) and not writer_process
     desired = TrajectoryPose(setup.workspace, setup.desired.times)
     leg_signals: list[LegSignals] = []  # once the recorder is open
     user_command = on_command
