@@ -15,16 +15,18 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/hil demo --out out/demo
 
-# Fast tier (ruff + pytest on python-can's virtual bus), then the SocketCAN tier on real vcan
+# Fast tier (ruff, mypy, pytest on python-can's virtual bus), then the SocketCAN tier on real vcan
 # (natively where the kernel has vcan, otherwise in a QEMU microVM; see tools/vcan/README.md).
 test: $(STAMP)
 	bash tools/vcan/install.sh
 	$(BIN)/ruff check hil plant_emulator tests benchmarks tools
+	$(BIN)/mypy hil plant_emulator
 	$(BIN)/pytest -q
 	bash tools/vcan/run-tier.sh
 
 test-fast: $(STAMP)
 	$(BIN)/ruff check hil plant_emulator tests benchmarks tools
+	$(BIN)/mypy hil plant_emulator
 	$(BIN)/pytest -q
 
 test-socketcan: $(STAMP)

@@ -16,7 +16,7 @@ from hil.logs.runlog import RunLog
 from hil.node.monitor import LOSSY_BUS
 from hil.platform.errors import ParameterError
 from hil.platform.params import PlatformParams
-from hil.runs.case import noise_overrides, payload_overrides
+from hil.runs.case import CaseSpec, loop_config, noise_overrides, payload_overrides, run_case
 from hil.runs.compare import CONTROLLERS, CompareResult, Run, run_compare
 from hil.runs.compare_report import beyond_markdown, ordering
 from hil.runs.lockstep import (
@@ -104,6 +104,27 @@ def test_payload_override_changes_the_plant_not_the_controllers(
     assert run.log.estimate_truth is not None
     assert run.log.estimate_truth[0] == pytest.approx(1825.35)
     assert run.log.estimates is not None and run.log.estimates[0, 0] < 1300
+
+
+def test_mismatch_scales_the_plants_leg_bodies_not_the_controllers(
+    params: PlatformParams,
+) -> None:
+    """The campaigns' ``mismatch`` axis: the plant's leg masses and inertias x (1 + m), the
+    controllers' file untouched; a case with it runs to a row."""
+    spec = CaseSpec("m", "pid", duration_s=0.05, mismatch=0.25)
+    setup = prepare(loop_config(spec))
+    assert setup.plant_params is not None
+    for part in ("lower", "upper"):
+        nominal, plant = getattr(params, part), getattr(setup.plant_params, part)
+        assert getattr(setup.params, part) == nominal  # the controllers' file
+        assert plant.mass_kg == pytest.approx(1.25 * nominal.mass_kg)
+        assert plant.inertia_transverse_kg_m2 == pytest.approx(
+            1.25 * nominal.inertia_transverse_kg_m2
+        )
+        assert plant.inertia_axial_kg_m2 == pytest.approx(1.25 * nominal.inertia_axial_kg_m2)
+        assert plant.com_from_joint_m == nominal.com_from_joint_m
+    row = run_case(spec).row
+    assert row["status"] != "error" and row["sync_cycles"] > 0, row
 
 
 def test_noise_override_and_unknown_keys(params: PlatformParams) -> None:

@@ -161,30 +161,15 @@ class RecordingProcess:
         self._what = "the live view" if self.path is None else f"recording '{self.path}'"
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-        ctx = multiprocessing.get_context("spawn")
-        reader, self._conn = ctx.Pipe(duplex=False)
-        done_reader, done_writer = ctx.Pipe(duplex=False)
-        self._done = done_reader
-        self._process = ctx.Process(
-            target=_writer_main,
-            args=(
-                reader,
-                done_writer,
-                None if self.path is None else str(self.path),
-                {k: str(v) for k, v in metadata.items()},
-                dbc_text,
-                None if dbc_path is None else str(dbc_path),
-                bus_name,
-                scene,
-                live,
-            ),
-            name="mcap-writer",
-            daemon=False,
+        self._start(
+            None if self.path is None else str(self.path),
+            {k: str(v) for k, v in metadata.items()},
+            dbc_text,
+            None if dbc_path is None else str(dbc_path),
+            bus_name,
+            scene,
+            live,
         )
-        self._process.start()
-        reader.close()
-        done_writer.close()
-        self._wait_started()
         self._fd = self._conn.fileno()
         with contextlib.suppress(OSError):  # else 64 KiB: more batches wait in our buffer
             fcntl.fcntl(self._fd, _F_SETPIPE_SZ, PIPE_BYTES)
@@ -192,6 +177,23 @@ class RecordingProcess:
         self._pending = bytearray()  # framed batches not yet taken by the pipe
         self.closed = False
         self.result: dict[str, Any] = {}
+
+    def _start(self, *writer_args: Any) -> None:
+        """The writer process (``spawn``: a fresh interpreter), its pipes, its first word."""
+        ctx = multiprocessing.get_context("spawn")
+        reader, self._conn = ctx.Pipe(duplex=False)
+        done_reader, done_writer = ctx.Pipe(duplex=False)
+        self._done = done_reader
+        self._process = ctx.Process(
+            target=_writer_main,
+            args=(reader, done_writer, *writer_args),
+            name="mcap-writer",
+            daemon=False,
+        )
+        self._process.start()
+        reader.close()
+        done_writer.close()
+        self._wait_started()
 
     def _wait_started(self) -> None:
         """The writer's first word: ready (serving live, or not), or why it could not start."""
@@ -226,9 +228,7 @@ class RecordingProcess:
                 except BlockingIOError:
                     return  # the pipe is full: the rest goes with the next batch
                 except BrokenPipeError as exc:
-                    raise HilError(
-                        f"{self._what}: the writer process is gone ({exc})"
-                    ) from exc
+                    raise HilError(f"{self._what}: the writer process is gone ({exc})") from exc
                 del pending[:n]
         finally:
             if block:

@@ -20,7 +20,13 @@ def frame_flags(msg: can.Message) -> int:
 
 
 def frame_from(
-    stamp: float, frame_id: int, flags: int, data: bytes, *, is_rx: bool, channel: str | None
+    stamp: float,
+    frame_id: int,
+    flags: int,
+    data: bytes | bytearray,
+    *,
+    is_rx: bool,
+    channel: str | None,
 ) -> can.Message:
     return can.Message(
         timestamp=stamp,

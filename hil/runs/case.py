@@ -105,7 +105,8 @@ def plant_overrides(spec: CaseSpec, params: PlatformParams) -> dict[str, Any]:
         scale = 1.0 + spec.mismatch
         for part, body in (("lower", params.lower), ("upper", params.upper)):
             out[f"leg.{part}.mass_kg"] = body.mass_kg * scale
-            out[f"leg.{part}.inertia_kg_m2"] = (np.asarray(body.inertia_kg_m2) * scale).tolist()
+            inertia = (body.inertia_transverse_kg_m2,) * 2 + (body.inertia_axial_kg_m2,)
+            out[f"leg.{part}.inertia_kg_m2"] = (np.asarray(inertia) * scale).tolist()
     if spec.noise:
         out.update(noise_overrides(params, spec.noise_seed, spec.noise))
     return out
@@ -120,7 +121,7 @@ def loop_config(spec: CaseSpec, *, record_path: Path | None = None) -> LoopConfi
     monitor = dict(base.monitor if base is not None else spec.monitor)
     if spec.frame_loss:  # losses are the condition, not a reason to stop
         monitor = {**monitor, **LOSSY_BUS}
-    case = {
+    case: dict[str, Any] = {
         "controller": spec.controller,
         "controller_config": dict(spec.settings),
         "plant_overrides": plant_overrides(spec, params),

@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 
 from hil.errors import ConfigError, RunError
-from hil.logs.record import McapRecorder, record_truth
+from hil.logs.record import record_truth
 from hil.logs.runlog import RunLog
 from hil.runs.lockstep import BusConfig, LoopConfig, RunLogger, prepare
-from hil.runs.processes import ProcessStats, run_controller, serve_emulator
+from hil.runs.processes import ProcessStats, Recorder, run_controller, serve_emulator
 from hil.runs.realtime import RealtimeOptions, prepare_process, warm_up
 from hil.runs.rt_stats import Histogram, latency_histograms
 
@@ -87,7 +87,7 @@ def run_realtime(
             logger.on_truth(cycle, t_s, pose, force)
             truth_at.append((time.time(), pose))
 
-    def write_truth(recorder: McapRecorder) -> None:
+    def write_truth(recorder: Recorder) -> None:
         for stamp, pose in truth_at:
             record_truth(recorder, stamp, pose)
 

@@ -32,7 +32,9 @@ def scenarios(campaign: Campaign, base: LoopConfig) -> list[Scenario]:
     """The tables' titles and descriptions, from the campaign's groups."""
     params = load_params(base.params_path)
     m = params.platform_mass_kg
-    values = {g.name: (g.axes[0].values[0] if g.axes else None) for g in campaign.groups}
+    values: dict[str, Any] = {
+        g.name: (g.axes[0].values[0] if g.axes else None) for g in campaign.groups
+    }
     out = []
     if "payload" in values:
         f = float(values["payload"])
