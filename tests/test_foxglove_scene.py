@@ -242,3 +242,74 @@ def test_controller_legs_hold_each_units_values_per_cycle(run: tuple[Path, RunRe
         dq = np.array([row[f"dq_{i}"] for i in range(1, 7)])
         assert np.abs(dq - log.dq[step]).max() < 2e-5
         assert all(f"eps_{i}" in row and f"c_{i}" in row for i in range(1, 7))
+
+
+def _topic(path: Path, topic: str) -> list[tuple[int, bytes]]:
+    with open(path, "rb") as f:
+        return [
+            (m.log_time, bytes(m.data))
+            for _, _, m in make_reader(f).iter_messages(topics=[topic], log_time_order=False)
+        ]
+
+
+def test_a_writer_process_log_has_the_desired_pose_an_in_process_log_has(
+    run: tuple[Path, RunResult], tmp_path: Path
+) -> None:
+    """A realtime master's log is written by a writer process, which has no controller step:
+    the loop hands it the step (``ProcessFrameRecorder.note_step``) among the frames. The same
+    frames and steps give the same ``/tf`` and ``/scene`` messages, byte for byte, as the
+    in-process recorder of a controller (pose from the feedback, desired from the steps)."""
+    from hil.logs.foxglove_scene import FoxgloveScene, StepTimes, TrajectoryPose
+    from hil.logs.record import FrameRecorder, McapRecorder
+    from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
+    from hil.protocol.codec import Protocol
+    from hil.runs.lockstep import prepare
+
+    source, _ = run
+    frames = [msg for _, msg in read_log(source).frames]
+    protocol = Protocol.load()
+    sync_id = protocol.message("SYNC_FD").frame_id
+    setup = prepare(LoopConfig(duration_s=0.3))
+    times = StepTimes(setup.desired.start_s, setup.desired.period_s)
+
+    def scene() -> FoxgloveScene:
+        desired = TrajectoryPose(setup.workspace, times)
+        return FoxgloveScene(setup.params, desired=desired, from_feedback=setup.start_pose)
+
+    def steps() -> Any:  # after each SYNC from the 6th on, the step a controller would be at
+        n = 0
+        for msg in frames:
+            step = None
+            if msg.arbitration_id == sync_id:
+                n += 1
+                step = n - 6 if n > 5 else None
+            yield msg, step
+
+    inline = tmp_path / "inline.mcap"
+    with McapRecorder(inline) as recorder:
+        here = scene().attach(recorder)
+        tap = FrameRecorder(recorder, protocol, "virtual")
+        for msg, step in steps():
+            tap(msg, "rx")
+            if step is not None:
+                assert isinstance(here.desired, TrajectoryPose)
+                here.desired.step = step
+    child = tmp_path / "child.mcap"
+    writer = RecordingProcess(child, metadata={}, dbc_text=None, dbc_path=None,
+                              bus_name="virtual", scene=scene().spec())  # fmt: skip
+    ptap = ProcessFrameRecorder(writer)
+    for msg, step in steps():
+        ptap(msg, "rx")
+        if step is not None:
+            ptap.note_step(step)
+    ptap.flush()
+    writer.close()
+    for topic in ("/tf", "/scene"):
+        assert _topic(child, topic) == _topic(inline, topic), topic
+    desired = [tf for _, tf in _decoded(child)[0]["/tf"] if tf.child_frame_id == "platform_desired"]
+    assert len(desired) > 5
+    # and each is the trajectory's pose at one of the steps handed over
+    grid = [setup.workspace.sample(float(t))[0] for t in times(range(len(frames)))]
+    for tf in desired:
+        p = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+        assert min(float(np.abs(p - g[:3]).max()) for g in grid) < 1e-12

@@ -395,7 +395,16 @@ def test_demo_realtime_writes_the_demo_outputs_and_consistent_statistics(tmp_pat
     log = read_log(out / "run.mcap")
     assert len(log.frames) == stats["recording"]["frames_recorded"]
     assert stats["recording"]["frames_recorded"] >= 13 * rt["cycles_run"] * 0.5
+    # the writer process's 3D channels carry the desired pose too, from the steps the loop
+    # hands it (none before the first command)
+    from mcap.reader import make_reader
+
+    with open(out / "run.mcap", "rb") as f:
+        tfs = [bytes(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/tf"])]
+    desired = sum(b"platform_desired" in data for data in tfs)
+    assert tfs and desired < len(tfs)
     if done.returncode == 0:
+        assert desired > 0
         assert stats["phase"] == "inactive"
         table = json.loads((out / "results.json").read_text())["fafs"]
         assert {"X", "dq1", "eps6"} <= set(table) and all(v > 0 for v in table.values())

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -255,14 +256,21 @@ class FoxgloveScene:
             self.pose_source = "measured (forward kinematics of the fed-back leg lengths)"
 
     def spec(self) -> Any:
-        """This scene as plain data for a writer process (the desired pose stays here: a
-        writer process has no controller step)."""
+        """This scene as plain data for a writer process. A desired pose goes with it when it
+        is a :class:`TrajectoryPose` on :class:`StepTimes` (plain data too): the writer then
+        evaluates the trajectory at the steps the loop hands it
+        (:meth:`hil.logs.record_process.ProcessFrameRecorder.note_step`)."""
         from hil.logs.record_process import SceneSpec
 
+        desired = self.desired
+        portable = None
+        if isinstance(desired, TrajectoryPose) and isinstance(desired.times, StepTimes):
+            portable = TrajectoryPose(desired.workspace, desired.times)
         return SceneSpec(
             tuple(map(tuple, self.base.tolist())),
             tuple(map(tuple, self.top.tolist())),
             self.start_pose,
+            portable,
         )
 
     def attach(self, sink: Any) -> FoxgloveScene:
@@ -393,6 +401,19 @@ class FoxgloveScene:
             self._sink.write_bytes(self._tf, ns, tf.encode())
         self._sink.write_bytes(self._scene, ns, scene.encode())
         self.samples += 1
+
+
+@dataclass(frozen=True)
+class StepTimes:
+    """The times of trajectory steps, ``start_s + period_s * k`` (what
+    :meth:`hil.node.joint_window.JointWindow.times` gives), as plain data a writer process
+    can be handed."""
+
+    start_s: float
+    period_s: float
+
+    def __call__(self, steps: Sequence[int]) -> np.ndarray:
+        return self.start_s + self.period_s * np.asarray(steps)
 
 
 class TrajectoryPose:

@@ -41,6 +41,7 @@ from hil.protocol.frame_bytes import RX, TX, frame_flags, frame_from
 
 _FRAME = struct.Struct("<BdIHB")  # kind 0, timestamp, id, flags, payload length
 _TRUTH = struct.Struct("<Bd6d")  # kind 1, time, pose
+_STEP = struct.Struct("<Bq")  # kind 2, the controller's trajectory step (the desired pose's)
 _LEN = struct.Struct("!i")  # multiprocessing.Connection's framing
 _F_SETPIPE_SZ = 1031
 PIPE_BYTES = 1 << 20
@@ -110,6 +111,11 @@ def _writer_main(
                     )  # fmt: skip
                     i += n
                     frames.write(msg, "tx" if flags & TX else "rx", stamp)
+                elif view[i] == 2:
+                    _, step = _STEP.unpack_from(view, i)
+                    i += _STEP.size
+                    if scene is not None and scene.desired is not None:
+                        scene.desired.step = step
                 else:
                     _, t_s, *pose = _TRUTH.unpack_from(view, i)
                     i += _TRUTH.size
@@ -129,11 +135,12 @@ class SceneSpec:
     base_joints_m: tuple[tuple[float, ...], ...]
     top_joints_m: tuple[tuple[float, ...], ...]
     start_pose: tuple[float, ...] | None = None
+    desired: Any = None  # a hil.logs.foxglove_scene.TrajectoryPose on StepTimes, or None
 
     def attach(self, recorder: Any) -> None:
         from hil.logs.foxglove_scene import FoxgloveScene
 
-        FoxgloveScene(self, from_feedback=self.start_pose).attach(recorder)
+        FoxgloveScene(self, desired=self.desired, from_feedback=self.start_pose).attach(recorder)
 
 
 class _Pose(list):  # type: ignore[type-arg]
@@ -280,6 +287,7 @@ class ProcessFrameRecorder:
         self.forced = 0
         self.peak_backlog = 0
         self.batches = 0
+        self._step: int | None = None
 
     def __call__(self, msg: can.Message, direction: str) -> None:
         tx = direction == "tx"
@@ -296,6 +304,13 @@ class ProcessFrameRecorder:
         if self._count > self.max_backlog:
             self.forced += 1
             self._ship(block=True)
+
+    def note_step(self, step: int) -> None:
+        """The controller's trajectory step, in the stream where it stands among the frames:
+        the writer's scene evaluates its desired pose there (an unchanged step is not sent)."""
+        if step != self._step:
+            self._step = step
+            self._buf += _STEP.pack(2, step)
 
     @property
     def backlog(self) -> int:

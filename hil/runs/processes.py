@@ -31,7 +31,7 @@ import can
 
 from hil.errors import ConfigError, RunError
 from hil.logs.foxglove_live import Endpoint, FoxgloveLive, serve
-from hil.logs.foxglove_scene import FoxgloveScene, TrajectoryPose
+from hil.logs.foxglove_scene import FoxgloveScene, StepTimes, TrajectoryPose
 from hil.logs.leg_signals import LegSignals
 from hil.logs.record import FrameRecorder, McapRecorder, record_truth
 from hil.logs.record_process import ProcessFrameRecorder, RecordingProcess
@@ -329,9 +329,13 @@ def run_controller(
     # schedule to find slack in, so it writes as frames come
     writer_process = realtime and sync_master and opts.defer_recording
     in_process = (cfg.record_path is not None or live is not None) and not writer_process
-    desired = TrajectoryPose(setup.workspace, setup.desired.times)
+    desired = TrajectoryPose(
+        setup.workspace, StepTimes(setup.desired.start_s, setup.desired.period_s)
+    )
     leg_signals: list[LegSignals] = []  # once the recorder is open
+    steps_to: list[ProcessFrameRecorder] = []  # a writer process's tap, once it is open
     user_command = on_command
+    last_leg = max(legs)
 
     def on_command_all(cycle: int, step: int, leg: int, f: float, unit: Any) -> None:
         desired.step = step
@@ -340,12 +344,23 @@ def run_controller(
         if user_command is not None:
             user_command(cycle, step, leg, f, unit)
 
+    def on_command_step(cycle: int, step: int, leg: int, f: float, unit: Any) -> None:
+        # a writer process's desired pose: the step, once per cycle, into the frames' stream
+        if leg == last_leg:
+            for tap in steps_to:
+                tap.note_step(step)
+        if user_command is not None:
+            user_command(cycle, step, leg, f, unit)
+
+    records = cfg.record_path is not None or live is not None
     node = make_controller(
         setup,
         cfg,
         legs=legs,
         sync_master=sync_master,
-        on_command=on_command_all if in_process else on_command,
+        on_command=on_command_all
+        if in_process
+        else (on_command_step if records and writer_process else on_command),
     )
     stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
     if realtime:
@@ -366,6 +381,8 @@ def run_controller(
     if isinstance(recorder, McapRecorder):
         leg_signals.append(LegSignals(recorder, legs=max(legs), clock=time.time))
     tap = _tap_for(recorder, setup, cfg.bus.interface)
+    if isinstance(tap, ProcessFrameRecorder):
+        steps_to.append(tap)
     try:
         _run_controller_loop(
             cfg, setup, node, stats, tap, legs, sync_master, timeout_s, realtime, opts
