@@ -8,6 +8,8 @@ length against the file), shared by both walks, are :class:`hil.logs.mcap_record
 from __future__ import annotations
 
 import zlib
+from collections.abc import Mapping
+from typing import TypeVar
 
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -39,6 +41,23 @@ from hil.logs.mcap_records import (
     parse_summary_offset,
     short_repr,
 )
+
+_Record = TypeVar("_Record", Schema, Channel)
+
+
+def _repeated(
+    kind: str,
+    record: _Record,
+    data_section: Mapping[int, _Record],
+    summary: dict[int, _Record],
+    pos: int,
+    region: str,
+) -> None:
+    """A schema or channel the summary repeats: the data section's, if that had it."""
+    known = data_section.get(record.id)
+    if known is not None and known != record:
+        raise LogDamage(pos, region, f"{kind} {record.id} differs from the data section's")
+    summary[record.id] = record
 
 
 class SummaryChecks(RecordWalk):
@@ -73,20 +92,10 @@ class SummaryChecks(RecordWalk):
             region = f"the summary section, {RECORD_NAMES[opcode]} record at byte {pos}"
             if opcode == Opcode.SCHEMA:
                 schema: Schema = self._parse(parse_schema, pos, end, region)
-                known_schema = self.schemas.get(schema.id)
-                if known_schema is not None and known_schema != schema:
-                    raise LogDamage(
-                        pos, region, f"schema {schema.id} differs from the data section's"
-                    )
-                summary_schemas[schema.id] = schema
+                _repeated("schema", schema, self.schemas, summary_schemas, pos, region)
             elif opcode == Opcode.CHANNEL:
                 channel: Channel = self._parse(parse_channel, pos, end, region)
-                known = self.channels.get(channel.id)
-                if known is not None and known != channel:
-                    raise LogDamage(
-                        pos, region, f"channel {channel.id} differs from the data section's"
-                    )
-                summary_channels[channel.id] = channel
+                _repeated("channel", channel, self.channels, summary_channels, pos, region)
             elif opcode == Opcode.STATISTICS:
                 if statistics is not None:
                     raise LogDamage(pos, region, "a second Statistics record")

@@ -180,6 +180,16 @@ def parse_message_index(f: Fields) -> MessageIndex:
     return MessageIndex(channel_id=cid, records=list(INDEX_ENTRY.iter_unpack(raw)))
 
 
+def _per_channel(f: Fields, what: str, each: str) -> dict[int, int]:
+    """A map of channel id (uint16) to uint64, prefixed by its byte length."""
+    entries = f.sub(what)
+    out: dict[int, int] = {}
+    while entries.pos < entries.end:
+        cid = entries.uint(2, "a channel id")
+        out[cid] = entries.uint(8, f"{each} of channel {cid}")
+    return out
+
+
 def parse_statistics(f: Fields) -> Statistics:
     message_count = f.uint(8, "the message count")
     schema_count = f.uint(2, "the schema count")
@@ -189,11 +199,7 @@ def parse_statistics(f: Fields) -> Statistics:
     chunk_count = f.uint(4, "the chunk count")
     start = f.uint(8, "the first log time")
     end = f.uint(8, "the last log time")
-    counts = f.sub("the message counts per channel")
-    per_channel: dict[int, int] = {}
-    while counts.pos < counts.end:
-        cid = counts.uint(2, "a channel id")
-        per_channel[cid] = counts.uint(8, f"the message count of channel {cid}")
+    per_channel = _per_channel(f, "the message counts per channel", "the message count")
     return Statistics(
         message_count=message_count,
         schema_count=schema_count,
@@ -212,11 +218,7 @@ def parse_chunk_index(f: Fields) -> ChunkIndex:
     end = f.uint(8, "the last log time")
     offset = f.uint(8, "the chunk offset")
     length = f.uint(8, "the chunk length")
-    entries = f.sub("the message index offsets")
-    offsets: dict[int, int] = {}
-    while entries.pos < entries.end:
-        cid = entries.uint(2, "a channel id")
-        offsets[cid] = entries.uint(8, f"the message index offset of channel {cid}")
+    offsets = _per_channel(f, "the message index offsets", "the message index offset")
     return ChunkIndex(
         message_start_time=start,
         message_end_time=end,

@@ -128,8 +128,15 @@ def signals_json(
     every value is a finite float (written as ``json`` writes a float, ``float.__repr__``);
     anything else (an int, a bool, a NaN, other names) through ``json.dumps``."""
     keys, fmt = template
+    if tuple(signals) == keys:
+        return _fill(fmt, log_time_s, signals)
+    return json.dumps({"log_time_s": log_time_s, **signals}).encode()
+
+
+def _fill(fmt: str, log_time_s: float, signals: Mapping[str, float]) -> bytes:
+    """:func:`signals_json` once the names are known to be the format's."""
     try:
-        if tuple(signals) == keys and math.isfinite(log_time_s + sum(signals.values())):
+        if math.isfinite(log_time_s + sum(signals.values())):
             return (fmt % (_float_repr(log_time_s), *map(_float_repr, signals.values()))).encode()
     except TypeError:  # a value that is not a float
         pass
@@ -296,9 +303,9 @@ class McapRecorder:
         if cid is None:
             cid = self.channel(topic, _schema_for(topic, units or {k: "" for k in signals}))
         template = self._templates.get(cid)
-        if template is None or template[0] != tuple(signals):
+        if template is None or template[0] != tuple(signals):  # the names compared once
             template = self._templates[cid] = signals_template(signals)
-        self.write_bytes(cid, round(log_time_s * 1e9), signals_json(template, log_time_s, signals))
+        self.write_bytes(cid, round(log_time_s * 1e9), _fill(template[1], log_time_s, signals))
         if self.scene is not None:
             self.scene.on_signals(topic, log_time_s, signals)
 

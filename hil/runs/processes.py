@@ -105,10 +105,10 @@ def open_recorder(
     the same ``run`` metadata as a lock-step run's plus ``role``. ``in_process=False`` (the
     realtime loops): a writer process (:mod:`hil.logs.record_process`). Prints a ready line.
 
-    ``scene`` (an in-process recorder): the 3D channels it records
-    (:mod:`hil.logs.foxglove_scene`; a writer process gets it as data, without the desired
-    pose); ``live``: the server that serves its channels, or the ``(host, port)`` to start one
-    on, in this process or in the writer process. Without ``cfg.record_path`` but with
+    ``scene``: the 3D channels it records (:mod:`hil.logs.foxglove_scene`; a writer process
+    gets it as data, its desired pose from the steps the loop hands over); ``live``: the
+    server that serves its channels, or the ``(host, port)`` to start one on, in this process
+    or in the writer process. Without ``cfg.record_path`` but with
     ``live``: the same recorder without a file (the channels are served, not kept)."""
     if cfg.record_path is None and live is None:
         return None
@@ -328,7 +328,8 @@ def run_controller(
     # the realtime master hands its log to a writer process once per cycle; a follower has no
     # schedule to find slack in, so it writes as frames come
     writer_process = realtime and sync_master and opts.defer_recording
-    in_process = (cfg.record_path is not None or live is not None) and not writer_process
+    records = cfg.record_path is not None or live is not None
+    in_process = records and not writer_process
     desired = TrajectoryPose(
         setup.workspace, StepTimes(setup.desired.start_s, setup.desired.period_s)
     )
@@ -352,15 +353,13 @@ def run_controller(
         if user_command is not None:
             user_command(cycle, step, leg, f, unit)
 
-    records = cfg.record_path is not None or live is not None
     node = make_controller(
         setup,
         cfg,
         legs=legs,
         sync_master=sync_master,
-        on_command=on_command_all
-        if in_process
-        else (on_command_step if records and writer_process else on_command),
+        # recorded in this process: every hook; by a writer process: the step; else the caller's
+        on_command=on_command_all if in_process else on_command_step if records else on_command,
     )
     stats = ProcessStats("controller" + (" (SYNC master)" if sync_master else ""))
     if realtime:
