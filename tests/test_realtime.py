@@ -205,6 +205,25 @@ def test_the_writer_process_writes_what_the_inline_recorder_writes(tmp_path: Pat
     assert all(f.is_fd and f.bitrate_switch for _, f in b)
 
 
+def test_a_log_that_cannot_be_written_is_a_usage_error_in_either_writer(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A file the OS refuses (``/proc`` takes no new file, even for root, whom ``os.access``
+    lets through): one line and exit 2, from the in-process recorder and from the writer
+    process alike (which used to die with a traceback and leave the parent an EOFError)."""
+    from hil.cli import main
+
+    bad = Path("/proc/stewart-hil-test.mcap")
+    with pytest.raises(ConfigError, match="cannot write it"):
+        McapRecorder(bad)
+    with pytest.raises(ConfigError, match="cannot write it"):
+        _writer(bad)
+    for extra in ([], ["--realtime"]):
+        assert main(["run", *extra, "--record", str(bad), "--timeout-s", "1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and str(bad) in err[0], err
+
+
 def test_a_full_pipe_delays_frames_and_loses_none(tmp_path: Path) -> None:
     """Far more than the pipe holds, handed over without waiting: what the pipe cannot take
     stays in the parent's buffer; a backlog beyond the limit is written with a blocking write

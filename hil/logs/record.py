@@ -39,6 +39,7 @@ import can
 from mcap.writer import CompressionType
 
 from hil import __version__
+from hil.errors import ConfigError
 from hil.logs.mcap_writer import ChunkWriter
 from hil.protocol.codec import Decoded, Protocol
 
@@ -158,6 +159,19 @@ def _schema_for(title: str, fields: Mapping[str, str]) -> dict[str, Any]:
     return {"type": "object", "title": title, "properties": props}
 
 
+def _open_log(path: Path) -> IO[bytes]:
+    """The log file, created with its directory; a path that cannot be written is a
+    configuration error (found when the run starts, before any frame)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return open(path, "wb")  # closed in McapRecorder.close()
+    except OSError as exc:
+        raise ConfigError(
+            f"recording '{path}': cannot write it ({exc.strerror or exc}): name a file in a "
+            "writable directory"
+        ) from exc
+
+
 class Discard:
     """Where a recorder without a file writes (``path`` None: a live view only): it counts
     the bytes, so that the writer's offsets are what they would be in a file, and keeps
@@ -199,8 +213,7 @@ class McapRecorder:
         if self.path is None:  # a live view only: the same records, served and not kept
             self._stream = Discard()
         else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            self._stream = _open_log(self.path)
         self._writer = ChunkWriter(
             self._stream,
             chunk_size=chunk_size,

@@ -82,9 +82,15 @@ def _writer_main(
         except ConfigError as exc:
             done.send_bytes(b"error:" + str(exc).encode())
             return
-    recorder = McapRecorder(
-        path, metadata=metadata, dbc_text=dbc_text, live=server, own_live=server is not None
-    )
+    try:
+        recorder = McapRecorder(
+            path, metadata=metadata, dbc_text=dbc_text, live=server, own_live=server is not None
+        )
+    except ConfigError as exc:  # the file cannot be written: the parent says it, one line
+        if server is not None:
+            server.close()
+        done.send_bytes(b"error:" + str(exc).encode())
+        return
     if scene is not None:
         scene.attach(recorder)
     frames = FrameRecorder(recorder, Protocol.load(dbc_path), bus_name)
@@ -207,8 +213,15 @@ class RecordingProcess:
         if not self._done.poll(START_TIMEOUT_S):
             self._process.kill()
             raise HilError(f"{self._what}: the writer process did not start")
-        started = self._done.recv_bytes()
-        if started.startswith(b"error:"):  # the live server could not start: a usage error
+        try:
+            started = self._done.recv_bytes()
+        except EOFError:  # it died before its first word (it prints its own traceback)
+            self._process.join(START_TIMEOUT_S)
+            raise HilError(
+                f"{self._what}: the writer process ended as it started (exit "
+                f"{self._process.exitcode})"
+            ) from None
+        if started.startswith(b"error:"):  # the live server or the file: a usage error
             self._process.join(START_TIMEOUT_S)
             raise ConfigError(started[len(b"error:") :].decode())
         if started.startswith(b"ready:"):
